@@ -1,0 +1,35 @@
+# Every target sets up its own virtual environment first (created once, reused after).
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+
+.PHONY: setup run test bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --upgrade pip==26.3
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+## run: fly the quadrotor along a helix under PID, plant and controller in two processes
+run: $(STAMP)
+	$(BIN)/hil run configs/quadrotor-pid.toml
+
+## test: the whole test suite (end-to-end tests start real processes on loopback)
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+## bench: loop rate against a bare ping-pong, real-time pacing, plant cost
+bench: $(STAMP)
+	$(BIN)/hil bench
+
+## lint: ruff and mypy --strict
+lint: $(STAMP)
+	$(BIN)/ruff check plant_node controller_node hil_bridge tests
+	$(BIN)/mypy
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""The control laws and trajectories, and the controller side of a run."""

@@ -1,0 +1,122 @@
+"""The six-loop PID cascade for the quadrotor.
+
+Outer loops (x, y, z) turn position errors into desired accelerations (vx, vy, vz), with the
+reference's acceleration fed forward. The inverse kinematics of the reference (section 1) give the
+thrust and the attitude references::
+
+    U1 = m sqrt(vx^2 + vy^2 + (vz + g)^2),  ux = m vx / U1,  uy = m vy / U1
+    phi_d = asin(ux sin psi_d - uy cos psi_d),  th_d = asin((ux cos psi_d + uy sin psi_d) / cos phi_d)
+
+(checked: substituting the model's ux, uy gives back sin(phi) and cos(phi) sin(th)). Inner loops
+(phi, theta, psi) are PIDs on the angle error with the derivative taken on the measured rate,
+scaled by the input gains b1 = l/Ix, b2 = l/Iy, b3 = 1/Iz; they do not cancel the model's coupling
+terms (that is what the model-based SMC and SC laws do).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from controller_node.pid import PidGains, pid_step
+from controller_node.trajectories import POSE_REFERENCE, POSE_TRAJECTORIES
+from hil_bridge.constants import GRAVITY_M_S2
+from hil_bridge.interfaces import ConfigTypes
+from hil_bridge.signals import SignalTable
+
+QUAD_MEASUREMENT = SignalTable.of(
+    ("x", "m"), ("y", "m"), ("z", "m"),
+    ("phi", "rad"), ("theta", "rad"), ("psi", "rad"),
+    ("vx", "m/s"), ("vy", "m/s"), ("vz", "m/s"),
+    ("phi_dot", "rad/s"), ("theta_dot", "rad/s"), ("psi_dot", "rad/s"),
+)
+QUAD_COMMAND = SignalTable.of(("U1", "N"), ("U2", "N"), ("U3", "N"), ("U4", "N m"))
+
+
+@dataclass(frozen=True)
+class QuadrotorNominal:
+    """The controller's own model of the vehicle (defaults: the reference's nominal values)."""
+
+    mass_kg: float = field(default=0.486, metadata={"min_exclusive": 0.0})
+    arm_length_m: float = field(default=0.25, metadata={"min_exclusive": 0.0})
+    inertia_x_kg_m2: float = field(default=3.8278e-3, metadata={"min_exclusive": 0.0})
+    inertia_y_kg_m2: float = field(default=3.8278e-3, metadata={"min_exclusive": 0.0})
+    inertia_z_kg_m2: float = field(default=7.6566e-3, metadata={"min_exclusive": 0.0})
+    max_tilt_rad: float = field(default=0.5, metadata={"min_exclusive": 0.0, "max": 1.5})
+    max_thrust_n: float = field(default=19.0, metadata={"min_exclusive": 0.0})
+
+
+@dataclass(frozen=True)
+class PidCascadeParams:
+    """Gains of the six loops. Chosen by pole placement on the double integrators, see README."""
+
+    x: PidGains = PidGains(kp=2.25, ki=0.1, kd=2.7, integral_limit=0.5)
+    y: PidGains = PidGains(kp=2.25, ki=0.1, kd=2.7, integral_limit=0.5)
+    z: PidGains = PidGains(kp=4.0, ki=0.5, kd=4.0, integral_limit=1.0)
+    phi: PidGains = PidGains(kp=225.0, ki=0.0, kd=24.0)
+    theta: PidGains = PidGains(kp=225.0, ki=0.0, kd=24.0)
+    psi: PidGains = PidGains(kp=36.0, ki=0.0, kd=12.0)
+
+
+def wrap_angle(a: float) -> float:
+    """``a`` folded into [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def attitude_references(m: float, vx: float, vy: float, vz: float, psi_d: float,
+                        max_tilt: float) -> tuple[float, float, float]:
+    """(U1, phi_d, theta_d) that realise the accelerations (vx, vy, vz) at yaw psi_d."""
+    u1 = m * math.sqrt(vx * vx + vy * vy + (vz + GRAVITY_M_S2) ** 2)
+    ux, uy = m * vx / u1, m * vy / u1
+    lim = math.sin(max_tilt)
+    sp, cp = math.sin(psi_d), math.cos(psi_d)
+    phi_d = math.asin(min(max(ux * sp - uy * cp, -lim), lim))
+    th_d = math.asin(min(max((ux * cp + uy * sp) / math.cos(phi_d), -lim), lim))
+    return u1, phi_d, th_d
+
+
+class QuadrotorPidCascade:
+    inputs: ClassVar[SignalTable] = QUAD_MEASUREMENT
+    outputs: ClassVar[SignalTable] = QUAD_COMMAND
+    references: ClassVar[SignalTable] = POSE_REFERENCE
+
+    @classmethod
+    def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
+        return {"params": PidCascadeParams, "vehicle": QuadrotorNominal, "trajectory": POSE_TRAJECTORIES}
+
+    def __init__(self, parts: Mapping[str, Any], dt_s: float, rng: np.random.Generator) -> None:
+        self.gains: PidCascadeParams = parts["params"]
+        self.vehicle: QuadrotorNominal = parts["vehicle"]
+        self.trajectory = parts["trajectory"]
+        self.dt = dt_s
+
+    def initial_state(self) -> tuple[float, ...]:
+        return (0.0,) * 6  # the six integrals
+
+    def reference(self, t: float) -> list[float]:
+        ref: list[float] = self.trajectory.reference(t)
+        return ref
+
+    def step(self, state: tuple[float, ...], y: Sequence[float], ref: Sequence[float],
+             t: float) -> tuple[tuple[float, ...], list[float]]:
+        g, v, dt = self.gains, self.vehicle, self.dt
+        i_x, i_y, i_z, i_phi, i_th, i_psi = state
+        i_x, ax = pid_step(g.x, i_x, ref[0] - y[0], ref[4] - y[6], dt)
+        i_y, ay = pid_step(g.y, i_y, ref[1] - y[1], ref[5] - y[7], dt)
+        i_z, az = pid_step(g.z, i_z, ref[2] - y[2], ref[6] - y[8], dt)
+        u1, phi_d, th_d = attitude_references(v.mass_kg, ax + ref[8], ay + ref[9], az + ref[10],
+                                              ref[3], v.max_tilt_rad)
+        i_phi, a_phi = pid_step(g.phi, i_phi, phi_d - y[3], -y[9], dt)
+        i_th, a_th = pid_step(g.theta, i_th, th_d - y[4], -y[10], dt)
+        i_psi, a_psi = pid_step(g.psi, i_psi, wrap_angle(ref[3] - y[5]), ref[7] - y[11], dt)
+        command = [
+            min(u1, v.max_thrust_n),
+            a_phi * v.inertia_x_kg_m2 / v.arm_length_m,
+            a_th * v.inertia_y_kg_m2 / v.arm_length_m,
+            a_psi * v.inertia_z_kg_m2,
+        ]
+        return (i_x, i_y, i_z, i_phi, i_th, i_psi), command

@@ -1,0 +1,127 @@
+"""``hil bench``: speed figures, each against a baseline measured in the same run.
+
+The machines are shared and noisy, so every figure is printed beside a baseline taken minutes
+apart at most: the full lockstep loop against a bare pyzmq ping-pong of the same frame size and
+placement; the plant's cost per sub-step against that ping-pong's round trip.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import timeit
+from pathlib import Path
+
+import zmq
+
+from hil_bridge import config
+from hil_bridge.codec import Codec
+from hil_bridge.launcher import launch
+from hil_bridge.runtime import PlantCore
+
+CONFIG = Path(__file__).resolve().parent.parent / "configs" / "quadrotor-pid.toml"
+
+
+def _pong(endpoint: str, cpu: int, n: int) -> None:
+    """The far end of the ping-pong: echo ``n + 1`` messages, then exit."""
+    if cpu >= 0:
+        os.sched_setaffinity(0, {cpu})
+    ctx = zmq.Context()
+    s = ctx.socket(zmq.ROUTER)
+    s.bind(endpoint)
+    for _ in range(n + 1):
+        ident, msg = s.recv_multipart()
+        s.send_multipart((ident, msg))
+    s.close(linger=1000)
+    ctx.term()
+
+
+def pingpong(cpu_a: int, cpu_b: int, n: int) -> float:
+    """Round trips per second of a bare DEALER/ROUTER exchange of one measurement-sized frame."""
+    endpoint = f"ipc://{tempfile.gettempdir()}/hil-bench-{os.getpid()}.sock"
+    server = subprocess.Popen([sys.executable, "-m", "hil_bridge.bench", "--pong", endpoint,
+                               str(cpu_b), str(n)])
+    old = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {cpu_a})
+        ctx = zmq.Context()
+        s = ctx.socket(zmq.DEALER)
+        s.connect(endpoint)
+        frame = Codec(12).encode(1, 1, time.monotonic_ns(), 0, [0.0] * 12)
+        s.send(frame)
+        s.recv()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            s.send(frame)
+            s.recv()
+        rate = n / (time.perf_counter() - t0)
+        s.close(linger=0)
+        ctx.term()
+    finally:
+        os.sched_setaffinity(0, old)
+        server.wait(timeout=30)
+    return rate
+
+
+def loop_run(overrides: list[str], mode: str = "lockstep") -> dict[str, object]:
+    """One ``hil run`` of the quadrotor in a scratch folder; returns its summary figures."""
+    import json
+    cfg = config.load(CONFIG, [f"run.mode={mode!r}", *overrides])
+    with tempfile.TemporaryDirectory() as tmp:
+        code = launch(cfg, Path(tmp), verbose=False)
+        summary: dict[str, object] = json.loads((Path(tmp) / "summary.json").read_text())
+    if code != 0:
+        raise RuntimeError(f"benchmark run failed: {summary['exit']}")
+    return summary
+
+
+def plant_cost_us(n: int) -> float:
+    cfg = config.load(CONFIG)
+    core = PlantCore(cfg)
+    x, u = core.model.initial_state(), [4.77, 0.0, 0.0, 0.0]
+    return timeit.timeit(lambda: core.model.advance(x, u, 3), number=n) / n / cfg.substeps * 1e6
+
+
+def main(quick: bool = False) -> int:
+    cpus = sorted(os.sched_getaffinity(0))
+    same, other = cpus[-1], cpus[0]
+    n_pp = 2000 if quick else 20000
+    sim_s = 1.0 if quick else 10.0
+    rt_s = 1.0 if quick else 20.0
+    print(f"hil bench ({'quick' if quick else 'full'}): {len(cpus)} CPUs, python {sys.version.split()[0]}")
+
+    print("\n1. lockstep loop (quadrotor + PID + records) against a bare pyzmq ping-pong, same run")
+    print(f"   {'placement':<12}{'ping-pong /s':>14}{'loop ticks /s':>15}{'ratio':>8}{'x real time':>13}")
+    placements = [("same-cpu", same, same)] + ([("split", other, same)] if len(cpus) > 1 else [])
+    for name, a, b in placements:
+        pp = pingpong(a, b, n_pp)
+        s = loop_run([f"run.duration_s={sim_s}", f"run.placement={name!r}"])
+        ticks_s = float(s["ticks"]) / float(s["wall_s"])  # type: ignore[arg-type]
+        print(f"   {name:<12}{pp:>14.0f}{ticks_s:>15.0f}{ticks_s / pp:>8.2f}{ticks_s / 1000:>13.1f}")
+
+    print(f"\n2. realtime pacing, {rt_s:g} s each (both nodes on CPU {same})")
+    print(f"   {'rate':<10}{'p50 us':>9}{'p99 us':>9}{'max us':>9}{'missed':>9}{'miss rate':>11}")
+    for rate in (1000, 10000):
+        s = loop_run([f"run.duration_s={rt_s}", f"run.control_rate_hz={rate}", f"plant.rate_hz={rate}"],
+                     mode="realtime")
+        link = s["link"]
+        assert isinstance(link, dict)
+        late = link["lateness"]
+        print(f"   {rate:<10}{late['p50_us']:>9.1f}{late['p99_us']:>9.1f}{late['max_us']:>9.1f}"
+              f"{link['missed']:>9}{link['miss_rate']:>11.3%}")
+
+    pp = pingpong(same, same, n_pp)
+    cost = plant_cost_us(2000 if quick else 20000)
+    print("\n3. plant cost (quadrotor, RK4) per sub-step, against the same-CPU ping-pong round trip")
+    print(f"   {cost:.2f} us per sub-step = {cost * pp / 1e6:.3f} round trips ({1e6 / pp:.1f} us each)")
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 5 and sys.argv[1] == "--pong":
+        _pong(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+    else:
+        sys.exit(main(quick="--quick" in sys.argv))

@@ -1,0 +1,178 @@
+"""``hil``: the one entry point. Each subcommand has its own arguments; exit codes in exits.py."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from hil_bridge import config
+from hil_bridge.exits import Exit
+
+
+def _load(args: argparse.Namespace, extra: Sequence[str] = ()) -> config.Config:
+    cfg = config.load(args.config, [*extra, *args.set])
+    from hil_bridge.runtime import check_cores
+    try:
+        check_cores(cfg)
+    except ValueError as exc:
+        raise config.ConfigError(args.config, "(plant/controller)", str(exc)) from None
+    return cfg
+
+
+def _with_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="a TOML file (see configs/)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a value, e.g. --set run.duration_s=5 (repeatable; VALUE is TOML)")
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    cfg = _load(args)
+    print(f"{args.config}: ok ({cfg.run.ticks} ticks at {cfg.run.control_rate_hz} Hz, "
+          f"{cfg.substeps} plant sub-steps per tick, config hash {cfg.hash})")
+    return int(Exit.OK)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from hil_bridge.launcher import launch, new_run_dir
+    cfg = _load(args, [f"run.mode={args.mode!r}"] if args.mode else [])
+    try:
+        run_dir = new_run_dir(cfg, args.out)
+    except FileExistsError as exc:
+        print(f"hil run: --out: {exc}", file=sys.stderr)
+        return int(Exit.CONFIG)
+    return launch(cfg, run_dir)
+
+
+def _node(args: argparse.Namespace, role: str) -> int:
+    from hil_bridge.launcher import auto_endpoint, write_config
+    from hil_bridge.runtime import run_controller, run_plant
+    from hil_bridge.summary import format_summary, summarize
+    cfg = _load(args)
+    out = Path(args.out or f"{cfg.run.out_dir}/{cfg.run.name}-{role}")
+    out.mkdir(parents=True, exist_ok=True)
+    if not (out / "config.toml").exists():
+        write_config(cfg, out)
+    endpoint = args.endpoint or auto_endpoint(cfg, private=False)
+    node_cfg = cfg.plant if role == "plant" else cfg.controller
+    cpu = args.cpu if args.cpu is not None else node_cfg.cpu
+    if not args.quiet:
+        print(f"{role}: {'binding' if role == 'plant' else 'connecting to'} {endpoint}", flush=True)
+    run = run_plant if role == "plant" else run_controller
+    outcome = run(cfg, endpoint, out, cpu)
+    if outcome.code:
+        print(f"{role}: {outcome.reason}", file=sys.stderr)
+    if not args.quiet:
+        print(format_summary(summarize(out, cfg.run.mode, cfg.run.control_rate_hz, cfg.run.name, cfg.hash)))
+        print(f"record: {out}")
+    return outcome.code
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from hil_bridge.launcher import new_run_dir, write_config
+    from hil_bridge.runtime import simulate
+    from hil_bridge.summary import format_summary, summarize
+    cfg = _load(args)
+    try:
+        run_dir = new_run_dir(cfg, args.out)
+    except FileExistsError as exc:
+        print(f"hil sim: --out: {exc}", file=sys.stderr)
+        return int(Exit.CONFIG)
+    write_config(cfg, run_dir)
+    simulate(cfg, run_dir)
+    print(format_summary(summarize(run_dir, "offline", cfg.run.control_rate_hz, cfg.run.name, cfg.hash)))
+    print(f"run folder: {run_dir}")
+    return int(Exit.OK)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from hil_bridge.analysis import compare_runs
+    report, identical = compare_runs(Path(args.run_a), Path(args.run_b))
+    print(report)
+    return int(Exit.FAILED) if args.exact and not identical else int(Exit.OK)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from hil_bridge.analysis import export_run
+    for path in export_run(Path(args.run), args.format):
+        print(path)
+    return int(Exit.OK)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from hil_bridge.report import report
+    for line in report(Path(args.run)):
+        print(line)
+    return int(Exit.OK)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from hil_bridge.bench import main as bench_main
+    return bench_main(quick=args.quick)
+
+
+def parser() -> argparse.ArgumentParser:
+    top = argparse.ArgumentParser(prog="hil", description="A two-board HIL bench in software.")
+    sub = top.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("run", help="run a paired plant/controller experiment from a config")
+    _with_config(p)
+    p.add_argument("--out", help="the run folder (default: run.out_dir/NAME-TIMESTAMP)")
+    p.add_argument("--mode", choices=config.MODES, help="override run.mode")
+    p.set_defaults(func=cmd_run)
+
+    for role in ("plant", "controller"):
+        p = sub.add_parser(role, help=f"run the {role} node alone (two machines, or a foreign peer)")
+        _with_config(p)
+        p.add_argument("--endpoint", help="ZeroMQ endpoint (overrides link.endpoint); the plant binds it, "
+                       "the controller connects to it, e.g. tcp://0.0.0.0:5555 / tcp://plant-host:5555")
+        p.add_argument("--out", help="folder for this node's record")
+        p.add_argument("--cpu", type=int, help=f"pin to this CPU (overrides {role}.cpu)")
+        p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
+        p.set_defaults(func=lambda a, r=role: _node(a, r))
+
+    p = sub.add_parser("sim", help="run plant and controller offline in one process (no sockets)")
+    _with_config(p)
+    p.add_argument("--out", help="the run folder")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("check", help="validate a config and exit (0 ok, 2 with the problem named)")
+    _with_config(p)
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("compare", help="largest and RMS difference of two runs, signal by signal")
+    p.add_argument("run_a")
+    p.add_argument("run_b")
+    p.add_argument("--exact", action="store_true", help="exit 1 if any value sample differs")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("export", help="write a run's records as CSV or MATLAB .mat")
+    p.add_argument("run")
+    p.add_argument("--format", choices=("csv", "mat"), required=True)
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("report", help="print a run's summary and write its PNG plots")
+    p.add_argument("run")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("bench", help="measure the loop, the link and real-time pacing")
+    p.add_argument("--quick", action="store_true", help="short runs (a smoke check of the benchmark)")
+    p.set_defaults(func=cmd_bench)
+    return top
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        code: int = args.func(args)
+    except config.ConfigError as exc:
+        print(f"hil {args.command}: {exc}", file=sys.stderr)
+        return int(Exit.CONFIG)
+    except KeyboardInterrupt:
+        return int(Exit.INTERRUPTED)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,40 @@
+"""Process placement (CPU pinning, real-time priority) and the realtime pacing of ticks."""
+
+from __future__ import annotations
+
+import os
+import time
+
+
+class PlacementError(Exception):
+    """The OS refused a requested placement; the message says what to change."""
+
+
+def apply_placement(role: str, cpu: int, rt_priority: int) -> dict[str, int]:
+    """Pin this process to ``cpu`` (unless -1) and ask for SCHED_FIFO ``rt_priority`` (unless 0)."""
+    if cpu >= 0:
+        allowed = os.sched_getaffinity(0)
+        if cpu not in allowed:
+            raise PlacementError(f"{role}.cpu = {cpu}: this process may run only on CPUs "
+                                 f"{sorted(allowed)}; choose one of them or -1")
+        os.sched_setaffinity(0, {cpu})
+    if rt_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        except OSError as exc:
+            raise PlacementError(
+                f"{role}.rt_priority = {rt_priority}: the OS refused SCHED_FIFO ({exc.strerror}); "
+                "it needs root or CAP_SYS_NICE and a real-time budget (sched_rt_runtime_us); "
+                "set it to 0 for ordinary scheduling") from None
+    return {"cpu": cpu, "rt_priority": rt_priority}
+
+
+def wait_until(deadline_ns: int, spin_ns: int) -> int:
+    """Sleep until ``spin_ns`` before the deadline, then spin; returns the lateness in ns."""
+    remaining = deadline_ns - spin_ns - time.monotonic_ns()
+    if remaining > 0:
+        time.sleep(remaining / 1e9)
+    now = time.monotonic_ns()
+    while now < deadline_ns:
+        now = time.monotonic_ns()
+    return now - deadline_ns

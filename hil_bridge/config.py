@@ -1,0 +1,349 @@
+"""Configuration: TOML files loaded into frozen dataclasses, checked before anything starts.
+
+Every error is one :class:`ConfigError` naming the file, the dotted key and what is expected.
+Field constraints live in each dataclass field's metadata: ``min``, ``min_exclusive``, ``max``,
+``choices``. Plants and laws declare the dataclasses of their own sub-tables
+(``[plant.params]``, ``[controller.trajectory]``, ...) through ``config_types``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hil_bridge import registry
+
+MODES = ("lockstep", "realtime")
+
+
+class ConfigError(Exception):
+    """A configuration problem: ``source: key: expected ...``."""
+
+    def __init__(self, source: str, key: str, expected: str) -> None:
+        self.source, self.key, self.expected = source, key, expected
+        super().__init__(f"{source}: {key}: {expected}")
+
+
+@dataclass(frozen=True)
+class RunSection:
+    duration_s: float = field(metadata={"min_exclusive": 0.0})
+    control_rate_hz: int = field(metadata={"min": 1})
+    name: str = "run"
+    mode: str = field(default="lockstep", metadata={"choices": MODES})
+    seed: int = field(default=0, metadata={"min": 0})
+    out_dir: str = "runs"
+    spin_us: int = field(default=200, metadata={"min": 0})
+    """Realtime mode: sleep until this long before a deadline, then spin."""
+    placement: str = field(default="same-cpu", metadata={"choices": ("same-cpu", "split", "os")})
+    """Where ``hil run`` puts nodes whose ``cpu`` is -1: both on one CPU (measured fastest for the
+    lockstep exchange on a 2-CPU machine), one per CPU, or wherever the OS likes."""
+
+    @property
+    def ticks(self) -> int:
+        return round(self.duration_s * self.control_rate_hz)
+
+
+@dataclass(frozen=True)
+class LinkSection:
+    endpoint: str = "auto"
+    """ZeroMQ endpoint the plant binds and the controller connects to; ``auto`` picks a private
+    ``ipc://`` path per run (for ``hil run``) or ``ipc:///tmp/hil-<run.name>.sock`` (one node)."""
+    timeout_s: float = field(default=2.0, metadata={"min_exclusive": 0.0})
+    """A peer silent for this long is lost."""
+    connect_timeout_s: float = field(default=15.0, metadata={"min_exclusive": 0.0})
+    """How long to wait for the peer at start-up (the other machine may start later)."""
+    heartbeat_s: float = field(default=0.2, metadata={"min_exclusive": 0.0})
+
+
+@dataclass(frozen=True)
+class NodeSection:
+    """Fields common to both nodes; the model/law and its sub-tables are added by the loader."""
+
+    cpu: int = field(default=-1, metadata={"min": -1})
+    """Pin the process to this CPU (-1: leave it to the OS)."""
+    rt_priority: int = field(default=0, metadata={"min": 0, "max": 99})
+    """SCHED_FIFO priority (0: ordinary scheduling)."""
+
+
+@dataclass(frozen=True)
+class PlantSection(NodeSection):
+    model: str = ""
+    rate_hz: int = field(default=0, metadata={"min": 1})
+    parts: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def cls(self) -> type:
+        return registry.resolve("plant", self.model)
+
+
+@dataclass(frozen=True)
+class ControllerSection(NodeSection):
+    law: str = ""
+    parts: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def cls(self) -> type:
+        return registry.resolve("law", self.law)
+
+
+# Keys that belong to one node's machine and may differ between the two ends of a link.
+LOCAL_KEYS = frozenset({"link.endpoint", "plant.cpu", "plant.rt_priority", "controller.cpu",
+                        "controller.rt_priority", "run.out_dir", "run.placement"})
+
+
+@dataclass(frozen=True)
+class Config:
+    source: str
+    run: RunSection
+    link: LinkSection
+    plant: PlantSection
+    controller: ControllerSection
+    resolved: Mapping[str, Any]
+    """The whole configuration with every default filled in, as plain TOML-able values."""
+
+    @property
+    def substeps(self) -> int:
+        return self.plant.rate_hz // self.run.control_rate_hz
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.run.control_rate_hz
+
+    @property
+    def resolved_shared(self) -> dict[str, Any]:
+        """The resolved configuration less the keys local to one machine (:data:`LOCAL_KEYS`)."""
+        return {s: {k: v for k, v in t.items() if f"{s}.{k}" not in LOCAL_KEYS}
+                for s, t in self.resolved.items()}
+
+    @property
+    def hash(self) -> str:
+        """SHA-256 (first 16 hex digits) of :attr:`resolved_shared`: what both ends must agree on."""
+        return hashlib.sha256(json.dumps(self.resolved_shared, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# ---------------------------------------------------------------------------------------------
+# Typed building of dataclasses from TOML tables
+
+
+def _describe(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_describe(args[0])}s"
+        return f"a list of {len(args)} {_describe(args[0])}s"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
+        tp, getattr(tp, "__name__", str(tp)))
+
+
+def _coerce(value: Any, tp: Any, key: str, src: str, base: Any = None) -> Any:
+    def bad(expected: str | None = None) -> ConfigError:
+        return ConfigError(src, key, f"expected {expected or _describe(tp)}, got {value!r}")
+
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad()
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad()
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad()
+        if not math.isfinite(value):
+            raise bad("a finite number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise bad()
+        return value
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise bad()
+        variadic = len(args) == 2 and args[1] is Ellipsis
+        if not variadic and len(value) != len(args):
+            raise bad()
+        kinds = [args[0]] * len(value) if variadic else list(args)
+        return tuple(_coerce(v, t, f"{key}[{i}]", src) for i, (v, t) in enumerate(zip(value, kinds)))
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        if not isinstance(value, dict):
+            raise bad("a table")
+        return build(tp, value, key, src, base=base)
+    raise TypeError(f"unsupported config field type {tp!r} at {key}")  # a programming error
+
+
+def _check(value: Any, meta: Mapping[str, Any], key: str, src: str) -> None:
+    if "choices" in meta and value not in meta["choices"]:
+        raise ConfigError(src, key, f"expected one of {', '.join(map(str, meta['choices']))}, got {value!r}")
+    for v in value if isinstance(value, tuple) else (value,):
+        if "min" in meta and v < meta["min"]:
+            raise ConfigError(src, key, f"expected a value >= {meta['min']}, got {v!r}")
+        if "min_exclusive" in meta and v <= meta["min_exclusive"]:
+            raise ConfigError(src, key, f"expected a value > {meta['min_exclusive']}, got {v!r}")
+        if "max" in meta and v > meta["max"]:
+            raise ConfigError(src, key, f"expected a value <= {meta['max']}, got {v!r}")
+
+
+def build(cls: type, table: Mapping[str, Any], prefix: str, src: str,
+          skip: Iterable[str] = (), base: Any = None) -> Any:
+    """An instance of dataclass ``cls`` from ``table``; unknown keys and bad values refused.
+
+    Keys the table leaves out keep their value in ``base`` (the field's default instance for a
+    nested table), else the class default: ``[controller.params.x] kp = 3`` changes only kp.
+    """
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name not in ("parts",)}
+    hints = typing.get_type_hints(cls)
+    skip = set(skip)
+    for key in table:
+        if key not in fields and key not in skip:
+            allowed = ", ".join(sorted(fields)) or "no keys"
+            raise ConfigError(src, f"{prefix}.{key}", f"unknown key (expected one of: {allowed})")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        key = f"{prefix}.{name}"
+        if name not in table:
+            if base is not None:
+                kwargs[name] = getattr(base, name)
+            elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ConfigError(src, key, f"missing value: expected {_describe(hints[name])}")
+            continue
+        nested_base = getattr(base, name) if base is not None else (
+            f.default if f.default is not dataclasses.MISSING else None)
+        value = _coerce(table[name], hints[name], key, src, base=nested_base)
+        _check(value, f.metadata, key, src)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _build_parts(plugin: type, table: Mapping[str, Any], prefix: str, src: str,
+                 common: Iterable[str]) -> dict[str, Any]:
+    parts: dict[str, Any] = {}
+    types_ = plugin.config_types(table)  # type: ignore[attr-defined]
+    for key in table:
+        if key not in types_ and key not in common:
+            allowed = ", ".join(sorted([*common, *types_]))
+            raise ConfigError(src, f"{prefix}.{key}", f"unknown key (expected one of: {allowed})")
+    for name, tp in types_.items():
+        sub = table.get(name, {})
+        key = f"{prefix}.{name}"
+        if not isinstance(sub, dict):
+            raise ConfigError(src, key, f"expected a table, got {sub!r}")
+        if isinstance(tp, Mapping):  # a table chosen by its kind
+            kind = sub.get("kind")
+            if kind not in tp:
+                raise ConfigError(src, f"{key}.kind", f"expected one of {', '.join(tp)}, got {kind!r}")
+            tp = tp[kind]
+        parts[name] = build(tp, sub, key, src)
+    return parts
+
+
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _section(raw: Mapping[str, Any], name: str, src: str) -> dict[str, Any]:
+    table = raw.get(name, {})
+    if not isinstance(table, dict):
+        raise ConfigError(src, name, f"expected a table, got {table!r}")
+    return table
+
+
+def from_dict(raw: Mapping[str, Any], src: str) -> Config:
+    """A checked :class:`Config` from a parsed TOML document."""
+    for key in raw:
+        if key not in ("run", "link", "plant", "controller"):
+            raise ConfigError(src, key, "unknown section (expected run, link, plant, controller)")
+    if "run" not in raw:
+        raise ConfigError(src, "run", "missing section: expected [run] with duration_s and control_rate_hz")
+    run = build(RunSection, _section(raw, "run", src), "run", src)
+    link = build(LinkSection, _section(raw, "link", src), "link", src)
+
+    nodes: dict[str, Any] = {}
+    for name, section_cls, selector in (("plant", PlantSection, "model"),
+                                        ("controller", ControllerSection, "law")):
+        table = _section(raw, name, src)
+        if not isinstance(table.get(selector), str):
+            raise ConfigError(src, f"{name}.{selector}",
+                              "missing value: expected a registry key or 'package.module:Class'")
+        common = [f.name for f in dataclasses.fields(section_cls) if f.name != "parts"]
+        scalars = {k: v for k, v in table.items() if k in common}
+        section = build(section_cls, scalars, name, src)
+        try:
+            plugin = section.cls
+        except LookupError as exc:
+            raise ConfigError(src, f"{name}.{selector}", f"expected {exc}") from None
+        parts = _build_parts(plugin, table, name, src, common)
+        nodes[name] = dataclasses.replace(section, parts=types.MappingProxyType(parts))
+
+    plant, controller = nodes["plant"], nodes["controller"]
+    if "rate_hz" not in _section(raw, "plant", src):
+        raise ConfigError(src, "plant.rate_hz", "missing value: expected an integer (Hz)")
+    if plant.rate_hz % run.control_rate_hz:
+        raise ConfigError(src, "plant.rate_hz", f"expected a whole multiple of run.control_rate_hz "
+                          f"({run.control_rate_hz} Hz), got {plant.rate_hz} Hz")
+    ticks = run.duration_s * run.control_rate_hz
+    if abs(ticks - round(ticks)) > 1e-9 * max(1.0, ticks):
+        raise ConfigError(src, "run.duration_s", f"expected a whole number of control ticks "
+                          f"(1/{run.control_rate_hz} s), got {run.duration_s} s = {ticks:g} ticks")
+
+    resolved = {"run": _plain(run), "link": _plain(link)}
+    for name, section in nodes.items():
+        flat = {k: v for k, v in _plain(section).items() if k != "parts"}
+        resolved[name] = {**flat, **_plain(section.parts)}
+    return Config(src, run, link, plant, controller, resolved)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``key.path=value`` -> (key, value); the value is read as TOML, else as a bare string."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError("--set", text, "expected key.path=value")
+    try:
+        parsed: Any = tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value
+    return key.strip(), parsed
+
+
+def apply_overrides(raw: dict[str, Any], overrides: Iterable[str], src: str) -> dict[str, Any]:
+    for text in overrides:
+        key, value = parse_override(text)
+        node: Any = raw
+        parts = key.split(".")
+        for i, part in enumerate(parts[:-1]):
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(src, ".".join(parts[: i + 1]), f"--set {key}: this key is not a table")
+        node[parts[-1]] = value
+    return raw
+
+
+def load(path: str | Path, overrides: Iterable[str] = ()) -> Config:
+    """Read, override and check a configuration file."""
+    src = str(path)
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise ConfigError(src, "(file)", f"expected a readable TOML file: {exc.strerror}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(src, "(syntax)", f"expected valid TOML: {exc}") from None
+    return from_dict(apply_overrides(raw, overrides, src), src)

@@ -1,0 +1,11 @@
+"""Physical and protocol constants shared by the whole project (one definition each)."""
+
+from __future__ import annotations
+
+GRAVITY_M_S2: float = 9.81
+"""Gravity used by every model and law (the reference's value; keep one constant)."""
+
+SCHEMA_VERSION: int = 1
+"""Version of the frame layout and handshake; both ends must agree."""
+
+NS_PER_S: int = 1_000_000_000

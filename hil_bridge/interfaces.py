@@ -1,0 +1,69 @@
+"""What the bridge expects of a plant model and of a control law.
+
+The bridge knows plants and laws only through these protocols and a registry key or dotted path in
+the configuration. Both are *pure cores*: state goes in and comes out; they hold no clock and do no
+I/O, so the same objects run offline, across two processes, and against a foreign peer.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+
+from hil_bridge.signals import SignalTable
+
+ConfigTypes = Mapping[str, "type | Mapping[str, type]"]
+"""Sub-table name -> frozen dataclass, or -> {kind: dataclass} for a table chosen by its ``kind``."""
+
+
+class PlantModel(Protocol):
+    state: ClassVar[SignalTable]
+    inputs: ClassVar[SignalTable]
+    outputs: ClassVar[SignalTable]
+    extras: ClassVar[SignalTable]
+
+    @classmethod
+    def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes: ...
+
+    def __init__(self, parts: Mapping[str, Any], dt_s: float, substeps: int,
+                 rng: np.random.Generator) -> None: ...
+
+    def initial_state(self) -> list[float]: ...
+
+    def advance(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
+        """Integrate one control tick (all its sub-steps) with ``u`` held."""
+        ...
+
+    def measure(self, x: Sequence[float], tick: int) -> list[float]: ...
+
+    def extras_row(self, x: Sequence[float], u: Sequence[float]) -> list[float]:
+        """Derived values worth recording (e.g. rotor commands), in the order of ``extras``."""
+        ...
+
+    def safe_input(self) -> list[float]:
+        """The input that puts the actuators in their safe state (motors off, PWM off)."""
+        ...
+
+
+class ControlLaw(Protocol):
+    inputs: ClassVar[SignalTable]
+    outputs: ClassVar[SignalTable]
+    references: ClassVar[SignalTable]
+
+    @classmethod
+    def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes: ...
+
+    def __init__(self, parts: Mapping[str, Any], dt_s: float, rng: np.random.Generator) -> None: ...
+
+    def initial_state(self) -> Any: ...
+
+    def reference(self, t: float) -> list[float]:
+        """The reference at time ``t``, in the order of ``references``."""
+        ...
+
+    def step(self, state: Any, y: Sequence[float], ref: Sequence[float],
+             t: float) -> tuple[Any, list[float]]:
+        """(state, measurement, reference, time) -> (new state, command)."""
+        ...

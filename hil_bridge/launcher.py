@@ -1,0 +1,147 @@
+"""``hil run``: start the plant and the controller, supervise them, and summarise the run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from types import FrameType
+
+import tomli_w
+
+from hil_bridge.config import Config
+from hil_bridge.exits import Exit
+from hil_bridge.records import EventLog
+from hil_bridge.summary import format_summary, summarize
+
+GRACE_S = 3.0
+"""After one node fails, how long beyond the link timeout the other may take to notice."""
+
+
+def new_run_dir(cfg: Config, out: str | None) -> Path:
+    """``out`` if given (refused if it already holds a run), else a fresh folder under run.out_dir."""
+    if out is not None:
+        path = Path(out)
+        if path.exists() and any(path.iterdir()):
+            raise FileExistsError(f"{path} already holds files; choose an empty or new --out folder")
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = Path(cfg.run.out_dir) / f"{cfg.run.name}-{stamp}"
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    path.mkdir(parents=True)
+    return path
+
+
+def write_config(cfg: Config, run_dir: Path) -> Path:
+    path = run_dir / "config.toml"
+    with open(path, "wb") as f:
+        tomli_w.dump(dict(cfg.resolved), f)
+    return path
+
+
+def auto_endpoint(cfg: Config, private: bool) -> str:
+    if cfg.link.endpoint != "auto":
+        return cfg.link.endpoint
+    if private:
+        fd, path = tempfile.mkstemp(prefix="hil-", suffix=".sock")
+        os.close(fd)
+        os.unlink(path)
+        return f"ipc://{path}"
+    return f"ipc:///tmp/hil-{cfg.run.name}.sock"
+
+
+def placement(cfg: Config) -> dict[str, int]:
+    """The CPU of each node: its own ``cpu`` if set, else what ``run.placement`` says."""
+    cpus = sorted(os.sched_getaffinity(0))
+    auto = {"same-cpu": (cpus[-1], cpus[-1]), "split": (cpus[0], cpus[-1]), "os": (-1, -1)}
+    plant_auto, ctrl_auto = auto[cfg.run.placement]
+    return {"plant": cfg.plant.cpu if cfg.plant.cpu >= 0 else plant_auto,
+            "controller": cfg.controller.cpu if cfg.controller.cpu >= 0 else ctrl_auto}
+
+
+def _describe_exit(code: int) -> str:
+    if code < 0:
+        return f"killed by {signal.Signals(-code).name}"
+    return f"exit {code}"
+
+
+def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
+    """Run both nodes to the end; returns the exit code of ``hil run``."""
+    config_path = write_config(cfg, run_dir)
+    endpoint = auto_endpoint(cfg, private=True)
+    cpus = placement(cfg)
+    events = EventLog(run_dir / "events.jsonl", "launcher")
+    events.emit("launch", endpoint=endpoint, placement=cpus, mode=cfg.run.mode)
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    for role in ("plant", "controller"):
+        cmd = [sys.executable, "-m", "hil_bridge.cli", role, str(config_path), "--out", str(run_dir),
+               "--endpoint", endpoint, "--cpu", str(cpus[role]), "--quiet"]
+        with open(run_dir / f"{role}.log", "wb") as log:
+            procs[role] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                           stdin=subprocess.DEVNULL, start_new_session=True)
+
+    interrupted: list[str] = []
+
+    def forward(signum: int, frame: FrameType | None) -> None:
+        interrupted.append(signal.Signals(signum).name)
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    first_failure: tuple[str, int] | None = None
+    failed_at = 0.0
+    try:
+        while any(p.poll() is None for p in procs.values()):
+            time.sleep(0.02)
+            for role, p in procs.items():
+                rc = p.poll()
+                if rc is not None and rc != 0 and first_failure is None:
+                    first_failure, failed_at = (role, rc), time.monotonic()
+                    events.emit("child_failed", role=role, status=_describe_exit(rc))
+            waited = time.monotonic() - failed_at
+            if first_failure and waited > cfg.link.timeout_s + GRACE_S:
+                for role, p in procs.items():
+                    if p.poll() is None:
+                        events.emit("child_stopped", role=role, why="did not stop after its peer failed")
+                        p.send_signal(signal.SIGTERM if waited < cfg.link.timeout_s + 2 * GRACE_S
+                                      else signal.SIGKILL)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if os.path.exists(endpoint[len("ipc://"):]) and endpoint.startswith("ipc://"):
+            os.unlink(endpoint[len("ipc://"):])
+
+    code, reason = int(Exit.OK), "completed"
+    nodes = {r: _node_reason(run_dir, r) for r in procs}
+    if interrupted:
+        code, reason = int(Exit.INTERRUPTED), f"interrupted by {interrupted[0]}"
+    elif first_failure is not None:
+        role, rc = first_failure
+        why = nodes[role] if rc > 0 and nodes[role] else _describe_exit(rc)
+        others = "".join(f"; {r}: {n}" for r, n in nodes.items() if r != role and n)
+        code = rc if rc > 0 else int(Exit.FAILED)
+        reason = f"the {role} process failed ({_describe_exit(rc)}): {why}{others}"
+    summary = summarize(run_dir, cfg.run.mode, cfg.run.control_rate_hz, cfg.run.name, cfg.hash,
+                        verdict=(code, reason))
+    events.emit("done", code=code, reason=reason)
+    if verbose:
+        print(format_summary(summary))
+        print(f"run folder: {run_dir}")
+    if code != 0:
+        print(f"hil run: {reason}\n  records kept in {run_dir}", file=sys.stderr)
+    return code
+
+
+def _node_reason(run_dir: Path, role: str) -> str | None:
+    path = run_dir / f"{role}.node.json"
+    return str(json.loads(path.read_text())["reason"]) if path.exists() else None

@@ -1,0 +1,295 @@
+"""One end of the ZeroMQ link between plant and controller.
+
+The plant binds a ROUTER socket (like a simulator that listens); the controller connects a DEALER.
+A ROUTER lets the plant see who sent each message: after the handshake it keeps one peer and counts
+everything else as ``foreign``. Every message that cannot be used is counted by reason and dropped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import socket
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import zmq
+
+from hil_bridge.codec import MAX_FRAME_BYTES, Codec, Frame, FrameError, control
+from hil_bridge.config import LinkSection
+from hil_bridge.constants import NS_PER_S, SCHEMA_VERSION
+from hil_bridge.signals import SignalTable
+
+
+class LinkError(Exception):
+    """A link failure; ``exit_code`` is what the node exits with."""
+
+    exit_code = 1
+
+
+class EndpointError(LinkError):
+    exit_code = 5
+
+
+class HandshakeError(LinkError):
+    exit_code = 4
+
+
+class PeerLost(LinkError):
+    exit_code = 3
+
+
+class PeerStopped(LinkError):
+    """The peer said bye before the run was complete."""
+
+    exit_code = 3
+
+
+class Interrupted(LinkError):
+    exit_code = 130
+
+
+def ensure_endpoint_free(endpoint: str) -> None:
+    """Refuse an ``ipc://`` path another live process listens on (libzmq would take it over)."""
+    if not endpoint.startswith("ipc://"):
+        return
+    path = endpoint[len("ipc://"):]
+    if not os.path.exists(path):
+        return
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.connect(path)
+    except OSError:
+        return  # a stale socket file: libzmq replaces it
+    finally:
+        probe.close()
+    raise EndpointError(f"endpoint {endpoint} is in use by another process; "
+                        "choose another with --endpoint or link.endpoint")
+
+
+def first_difference(mine: Any, theirs: Any, prefix: str = "") -> str | None:
+    """The first key at which two plain config trees differ, as ``key: here X, peer Y``."""
+    if isinstance(mine, dict) and isinstance(theirs, dict):
+        for key in sorted(set(mine) | set(theirs)):
+            d = first_difference(mine.get(key), theirs.get(key), f"{prefix}{key}.")
+            if d:
+                return d
+        return None
+    if mine != theirs:
+        return f"{prefix.rstrip('.')} is {mine!r} here but {theirs!r} at the peer"
+    return None
+
+
+class Link:
+    def __init__(self, role: str, endpoint: str, cfg: LinkSection, rx: SignalTable,
+                 tx: SignalTable, stop: Callable[[], bool] = lambda: False) -> None:
+        self.role, self.endpoint, self.cfg, self.stop = role, endpoint, cfg, stop
+        self.rx_table, self.tx_table = rx, tx
+        self.rx, self.tx = Codec(len(rx)), Codec(len(tx))
+        self.counters: Counter[str] = Counter()
+        self.peer: bytes | None = None
+        self.peer_info: dict[str, Any] = {}
+        self.ctx = zmq.Context()
+        self.sock = self.ctx.socket(zmq.ROUTER if role == "plant" else zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 500)
+        self.sock.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
+        self.sock.setsockopt(zmq.RCVTIMEO, max(1, int(cfg.heartbeat_s * 1000)))
+        try:
+            if role == "plant":
+                self.sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
+                ensure_endpoint_free(endpoint)
+                self.sock.bind(endpoint)
+            else:
+                self.sock.connect(endpoint)
+        except zmq.ZMQError as exc:
+            self.close(linger_ms=0)
+            verb = "bind" if role == "plant" else "connect"
+            raise EndpointError(f"cannot {verb} {endpoint}: {exc.strerror}") from None
+        except EndpointError:
+            self.close(linger_ms=0)
+            raise
+        self._fd: int = int(self.sock.getsockopt(zmq.FD))
+        self.last_rx_ns = time.monotonic_ns()
+        self.last_tx_ns = self.last_rx_ns
+
+    # -- sending ---------------------------------------------------------------------------
+    def _send(self, payload: bytes) -> None:
+        try:
+            if self.peer is None:
+                self.sock.send(payload)
+            else:
+                self.sock.send_multipart((self.peer, payload))
+        except zmq.ZMQError as exc:
+            raise PeerLost(f"cannot send to the {self.peer_role}: {exc.strerror}") from None
+        self.last_tx_ns = time.monotonic_ns()
+
+    def send(self, tick: int, due: int, values: list[float], echo_ns: int = 0) -> int:
+        """Send one data frame; returns its send time (monotonic ns)."""
+        now = time.monotonic_ns()
+        self._send(self.tx.encode(tick, due, now, echo_ns, values))
+        return now
+
+    def send_control(self, kind: str, **fields: Any) -> None:
+        self._send(control(kind, **fields))
+
+    @property
+    def peer_role(self) -> str:
+        return "controller" if self.role == "plant" else "plant"
+
+    # -- receiving -------------------------------------------------------------------------
+    def _recv_raw(self, deadline_ns: int | None) -> tuple[bytes, bytes] | None:
+        """One raw message (identity, payload), or None when this wait slice ends.
+
+        Without a deadline this blocks for at most one heartbeat period; with one it waits on the
+        socket's file descriptor with microsecond resolution (for realtime mode).
+        """
+        if deadline_ns is None:
+            try:
+                parts = self.sock.recv_multipart(copy=True)
+            except zmq.Again:
+                return None
+        else:
+            while not (int(self.sock.getsockopt(zmq.EVENTS)) & zmq.POLLIN):
+                remaining = (deadline_ns - time.monotonic_ns()) / NS_PER_S
+                if remaining <= 0:
+                    return None
+                select.select([self._fd], [], [], min(remaining, self.cfg.heartbeat_s))
+            parts = self.sock.recv_multipart(copy=True)
+        if self.role == "plant":
+            return (parts[0], parts[-1]) if len(parts) >= 2 else (b"", b"")
+        return b"", parts[-1]
+
+    def receive(self, deadline_ns: int | None = None) -> Frame | dict[str, Any] | None:
+        """The next usable message from the peer, or None if the wait slice ended first."""
+        got = self._recv_raw(deadline_ns)
+        if got is None:
+            return None
+        ident, payload = got
+        try:
+            msg = self.rx.decode(payload)
+        except FrameError as exc:
+            self.counters[exc.reason] += 1
+            return None
+        if self.peer is not None and self.role == "plant" and ident != self.peer:
+            self.counters["foreign"] += 1
+            return None
+        self.last_rx_ns = time.monotonic_ns()
+        return msg
+
+    def _idle(self) -> None:
+        """Between wait slices: heartbeat, peer timeout, interruption."""
+        if self.stop():
+            raise Interrupted("interrupted (SIGINT/SIGTERM)")
+        now = time.monotonic_ns()
+        if now - self.last_rx_ns > self.cfg.timeout_s * NS_PER_S:
+            raise PeerLost(f"no message from the {self.peer_role} for {self.cfg.timeout_s:g} s")
+        if self.peer is not None and now - self.last_tx_ns > self.cfg.heartbeat_s * NS_PER_S:
+            self.send_control("heartbeat")
+
+    def _control(self, msg: Mapping[str, Any]) -> None:
+        kind = msg["type"]
+        if kind == "bye":
+            raise PeerStopped(f"the {self.peer_role} stopped: {msg.get('reason', 'no reason given')}")
+        if kind not in ("heartbeat", "hello", "welcome"):  # repeated handshake lines are harmless
+            self.counters["unexpected"] += 1
+
+    def wait_data(self, tick: int, deadline_ns: int | None = None) -> Frame | None:
+        """The data frame of ``tick``; None if ``deadline_ns`` passes first (realtime mode).
+
+        Older frames are counted as ``stale``, newer ones as ``early``, and dropped.
+        """
+        while True:
+            msg = self.receive(deadline_ns)
+            if msg is None:
+                if deadline_ns is not None and time.monotonic_ns() >= deadline_ns:
+                    self._idle()
+                    return None
+                self._idle()
+                continue
+            if isinstance(msg, dict):
+                self._control(msg)
+                continue
+            if msg.tick == tick:
+                return msg
+            self.counters["stale" if msg.tick < tick else "early"] += 1
+
+    # -- handshake ---------------------------------------------------------------------------
+    def _info(self, config: Mapping[str, Any], config_hash: str) -> dict[str, Any]:
+        return {"role": self.role, "sends": self.tx_table.to_wire(),
+                "expects": self.rx_table.to_wire(), "config_hash": config_hash, "config": config}
+
+    def _mismatch(self, info: Mapping[str, Any], config: Mapping[str, Any], config_hash: str) -> str | None:
+        if info.get("role") != self.peer_role:
+            return f"the peer is a {info.get('role')!r}, expected a {self.peer_role}"
+        diff = self.rx_table.difference(info.get("sends"))
+        if diff:
+            return f"what the {self.peer_role} sends does not match what the {self.role} expects: {diff}"
+        diff = self.tx_table.difference(info.get("expects"))
+        if diff:
+            return f"what the {self.role} sends does not match what the {self.peer_role} expects: {diff}"
+        if info.get("config_hash") != config_hash:
+            d = first_difference(dict(config), info.get("config"))
+            return f"the configurations differ: {d or 'hash ' + str(info.get('config_hash'))}"
+        return None
+
+    def handshake(self, config: Mapping[str, Any], config_hash: str) -> None:
+        """Exchange role, schema, signal tables and config; raise HandshakeError on a mismatch."""
+        give_up = time.monotonic_ns() + int(self.cfg.connect_timeout_s * NS_PER_S)
+        mine = self._info(config, config_hash)
+        next_hello = 0
+        while time.monotonic_ns() < give_up:
+            if self.stop():
+                raise Interrupted("interrupted during the handshake")
+            if self.role == "controller" and time.monotonic_ns() >= next_hello:
+                self.send_control("hello", **mine)
+                next_hello = time.monotonic_ns() + int(self.cfg.heartbeat_s * NS_PER_S)
+            got = self._recv_raw(None)
+            if got is None:
+                continue
+            ident, payload = got
+            try:
+                msg = self.rx.decode(payload)
+            except FrameError as exc:
+                self.counters[exc.reason] += 1
+                if exc.reason == "schema":
+                    raise HandshakeError(f"the peer speaks another schema version ({exc}); "
+                                         f"this end speaks {SCHEMA_VERSION}") from None
+                continue
+            if not isinstance(msg, dict):
+                self.counters["early"] += 1
+                continue
+            kind = msg["type"]
+            if self.role == "plant" and kind == "hello":
+                self.peer = ident
+                problem = self._mismatch(msg, config, config_hash)
+                if problem:
+                    self.send_control("reject", reason=problem)
+                    raise HandshakeError(problem)
+                self.send_control("welcome", **mine)
+                self.peer_info = msg
+                self.last_rx_ns = time.monotonic_ns()
+                return
+            if self.role == "controller" and kind == "reject":
+                raise HandshakeError(f"the plant refused: {msg.get('reason')}")
+            if self.role == "controller" and kind == "welcome":
+                problem = self._mismatch(msg, config, config_hash)
+                if problem:
+                    self.send_control("bye", reason=f"handshake: {problem}")
+                    raise HandshakeError(problem)
+                self.peer_info = msg
+                self.last_rx_ns = time.monotonic_ns()
+                return
+            if kind == "bye":
+                raise HandshakeError(f"the {self.peer_role} stopped: {msg.get('reason')}")
+        raise PeerLost(f"no {self.peer_role} answered on {self.endpoint} within "
+                       f"{self.cfg.connect_timeout_s:g} s (link.connect_timeout_s)")
+
+    def close(self, reason: str | None = None, linger_ms: int = 500) -> None:
+        if reason is not None and (self.peer is not None or self.role == "controller"):
+            with contextlib.suppress(LinkError, zmq.ZMQError):
+                self.send_control("bye", reason=reason)
+        self.sock.close(linger=linger_ms)
+        self.ctx.term()

@@ -1,0 +1,129 @@
+"""Records: what each node saw and sent, one row per tick, streamed to disk as the run goes.
+
+A record is two files: ``NAME.f64`` (rows of little-endian float64, appended and flushed at least
+twice a second, so a killed run keeps what it had) and ``NAME.json`` (column names, units, and
+which columns hold wall-clock timing and so differ between runs). Load one with::
+
+    from hil_bridge.records import load_record; rec = load_record("runs/…/plant")
+
+and in MATLAB after ``hil export RUN --format mat``: ``r = load('plant.mat')``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from array import array
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil_bridge.signals import SignalTable
+
+FLUSH_INTERVAL_S = 0.5
+
+
+class Recorder:
+    def __init__(self, base: Path, columns: SignalTable, timing: Sequence[str] = (),
+                 meta: dict[str, Any] | None = None) -> None:
+        self.base, self.columns, self.n = base, columns, len(columns)
+        base.parent.mkdir(parents=True, exist_ok=True)
+        header = {"columns": list(columns.names), "units": list(columns.units),
+                  "timing": list(timing), "dtype": "<f8", **(meta or {})}
+        base.with_suffix(".json").write_text(json.dumps(header, indent=1) + "\n")
+        self._file = open(base.with_suffix(".f64"), "wb")
+        self._rows = array("d")
+        self.rows = 0
+        self._next_flush = time.monotonic() + FLUSH_INTERVAL_S
+
+    def write(self, row: Sequence[float]) -> None:
+        """Append one row (exactly one value per column)."""
+        if len(row) != self.n:
+            raise ValueError(f"{self.base.name}: row of {len(row)} values, expected {self.n}")
+        self._rows.extend(row)
+        self.rows += 1
+        if time.monotonic() >= self._next_flush:
+            self.flush()
+
+    def flush(self) -> None:
+        self._rows.tofile(self._file)
+        self._file.flush()
+        self._rows = array("d")
+        self._next_flush = time.monotonic() + FLUSH_INTERVAL_S
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+
+
+@dataclass(frozen=True)
+class Record:
+    """A loaded record: ``data`` has one row per tick; ``rec["x"]`` is one column."""
+
+    name: str
+    columns: tuple[str, ...]
+    units: tuple[str, ...]
+    timing: tuple[str, ...]
+    data: np.ndarray
+    groups: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    """Named column groups (e.g. a law's ``inputs``, ``references``, ``outputs``)."""
+
+    def __getitem__(self, column: str) -> np.ndarray:
+        return self.data[:, self.columns.index(column)]
+
+    def __contains__(self, column: object) -> bool:
+        return column in self.columns
+
+    def __len__(self) -> int:
+        return int(self.data.shape[0])
+
+    def unit(self, column: str) -> str:
+        return self.units[self.columns.index(column)]
+
+    def value_columns(self) -> Iterator[str]:
+        """Columns that carry values rather than wall-clock timing."""
+        return (c for c in self.columns if c not in self.timing)
+
+
+def load_record(base: str | Path) -> Record:
+    """Load ``base.f64`` with its ``base.json``; a partly written last row is left out."""
+    base = Path(base)
+    if base.suffix in (".f64", ".json"):
+        base = base.with_suffix("")
+    header = json.loads(base.with_suffix(".json").read_text())
+    columns = tuple(header["columns"])
+    flat = np.fromfile(base.with_suffix(".f64"), dtype=header.get("dtype", "<f8"))
+    rows = flat.size // len(columns)
+    data = flat[: rows * len(columns)].reshape(rows, len(columns))
+    groups = {k: tuple(v) for k, v in header.get("groups", {}).items()}
+    return Record(base.name, columns, tuple(header["units"]), tuple(header.get("timing", ())), data, groups)
+
+
+class EventLog:
+    """``events.jsonl``: one JSON object per line, appended by every process of the run."""
+
+    def __init__(self, path: Path, source: str) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path, self.source = path, source
+
+    def emit(self, event: str, **fields: Any) -> None:
+        line = json.dumps({"wall_time": time.time(), "source": self.source, "event": event, **fields})
+        # One write per line with O_APPEND keeps lines from several processes whole.
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        try:
+            os.write(fd, (line + "\n").encode())
+        finally:
+            os.close(fd)
+
+
+def read_events(run_dir: Path) -> list[dict[str, Any]]:
+    path = run_dir / "events.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]

@@ -1,0 +1,37 @@
+"""Find plants, control laws by a registry key or a dotted path, never by import from the bridge.
+
+Built-in and third-party plugins register under the entry-point groups ``hil.plants`` and
+``hil.laws`` (see ``pyproject.toml``); any class can also be named as ``package.module:Class``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from importlib.metadata import entry_points
+
+GROUPS = {"plant": "hil.plants", "law": "hil.laws"}
+
+
+def known(kind: str) -> dict[str, str]:
+    """Registry key -> dotted path for ``kind`` ("plant" or "law")."""
+    return {ep.name: ep.value for ep in entry_points(group=GROUPS[kind])}
+
+
+def resolve(kind: str, name: str) -> type:
+    """The class that ``name`` (a registry key or ``package.module:Class``) designates.
+
+    Raises LookupError with the keys that would have been accepted.
+    """
+    target = known(kind).get(name, name)
+    if ":" not in target:
+        keys = ", ".join(sorted(known(kind))) or "(none registered)"
+        raise LookupError(f"one of {keys}, or a dotted path 'package.module:Class'; got {name!r}")
+    module_name, _, attr = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise LookupError(f"an importable module; {module_name!r} failed: {exc}") from exc
+    cls = getattr(module, attr, None)
+    if not isinstance(cls, type):
+        raise LookupError(f"a class; {module_name!r} has no class {attr!r}")
+    return cls

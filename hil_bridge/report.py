@@ -1,0 +1,107 @@
+"""``hil report``: the summary of a run and its PNG plots."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import matplotlib
+import matplotlib.figure
+
+matplotlib.use("Agg")  # files only; no screen needed
+import matplotlib.pyplot as plt
+import numpy as np
+
+from hil_bridge.records import Record, load_record
+from hil_bridge.summary import format_summary
+
+
+def _save(fig: matplotlib.figure.Figure, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _rows(run: Path) -> int:
+    """Completed ticks (records may end with one safe-state row after a fault)."""
+    s = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+    return int(s.get("ticks", 0)) or -1
+
+
+def plot_path(plant: Record, ctrl: Record, n: int, path: Path) -> Path | None:
+    if not all(c in plant for c in ("x", "y", "z")) or "x_ref" not in ctrl:
+        return None
+    fig = plt.figure(figsize=(6, 5))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(ctrl["x_ref"][:n], ctrl["y_ref"][:n], ctrl["z_ref"][:n], "k--", lw=1, label="reference")
+    ax.plot(plant["x"][:n], plant["y"][:n], plant["z"][:n], "C0", lw=1.2, label="flown")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax.legend()
+    return _save(fig, path)
+
+
+def plot_errors(plant: Record, ctrl: Record, n: int, path: Path) -> Path | None:
+    axes = [c[:-4] for c in ctrl.groups.get("references", ()) if c.endswith("_ref") and c[:-4] in plant]
+    if not axes:
+        return None
+    fig, subs = plt.subplots(len(axes), 1, figsize=(7, 1.8 * len(axes)), sharex=True, squeeze=False)
+    t = plant["t_s"][:n]
+    for ax, name in zip(subs[:, 0], axes):
+        ax.plot(t, ctrl[f"{name}_ref"][:n] - plant[name][:n], lw=1)
+        ax.set_ylabel(f"e_{name} [{plant.unit(name)}]")
+        ax.grid(alpha=0.3)
+    subs[-1, 0].set_xlabel("t [s]")
+    fig.suptitle("tracking error (reference - truth)")
+    return _save(fig, path)
+
+
+def plot_commands(plant: Record, n: int, path: Path) -> Path | None:
+    cols = list(plant.groups.get("extras", ())) or list(plant.groups.get("inputs", ()))
+    if not cols:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    t = plant["t_s"]  # every row, the safe-state row after a fault included
+    for c in cols:
+        ax.plot(t, plant[c], lw=0.8, label=c)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(f"[{plant.unit(cols[0])}]")
+    ax.set_title("actuator commands")
+    ax.legend(ncol=4, fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_timing(plant: Record, n: int, path: Path) -> Path | None:
+    rtt = plant["rtt_ns"][:n]
+    late = plant["lateness_ns"][:n]
+    if not (rtt > 0).any():
+        return None  # an offline run has no link
+    fig, subs = plt.subplots(1, 2, figsize=(9, 3.2))
+    for ax, v, title in ((subs[0], rtt, "link round trip"), (subs[1], late, "tick lateness")):
+        v = v[v >= 0] / 1000.0
+        if v.size and v.max() > 0:
+            ax.hist(v, bins=np.logspace(np.log10(max(v.min(), 0.1)), np.log10(v.max() + 1), 60))
+            ax.set_xscale("log")
+        ax.set_xlabel("us")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def report(run: Path) -> Iterator[str]:
+    """Yield the summary text, then the path of each plot written into ``run``."""
+    if (run / "summary.json").exists():
+        yield format_summary(json.loads((run / "summary.json").read_text()))
+    plant, ctrl = load_record(run / "plant"), load_record(run / "controller")
+    n = _rows(run)
+    n = len(plant) if n < 0 else n
+    for made in (plot_path(plant, ctrl, n, run / "path3d.png"),
+                 plot_errors(plant, ctrl, n, run / "errors.png"),
+                 plot_commands(plant, n, run / "commands.png"),
+                 plot_timing(plant, n, run / "timing.png")):
+        if made is not None:
+            yield str(made)

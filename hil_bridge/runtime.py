@@ -1,0 +1,277 @@
+"""The tick loops: offline (one process), plant node and controller node.
+
+The same two cores step in every setting, in the same order, with the same float64 values, so an
+ideal lockstep run records exactly what the offline run records. The nodes are thin shells around
+the cores: configure -> handshake -> loop(receive, step, send, record) -> terminate.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+
+from hil_bridge.clock import PlacementError, apply_placement, wait_until
+from hil_bridge.config import Config
+from hil_bridge.constants import NS_PER_S
+from hil_bridge.exits import Exit
+from hil_bridge.link import Interrupted, Link, LinkError
+from hil_bridge.records import EventLog, Recorder
+from hil_bridge.signals import SignalTable
+
+PLANT_TIMING = ("lateness_ns", "rtt_ns", "missed")
+CONTROLLER_TIMING = ("compute_ns",)
+_CLOCK = SignalTable.of(("tick", "1"), ("t_s", "s"))
+
+
+def node_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """Independent generators for the plant and the controller, derived from the run's seed."""
+    a, b = np.random.SeedSequence(seed).spawn(2)
+    return np.random.default_rng(a), np.random.default_rng(b)
+
+
+class PlantCore:
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.model: Any = cfg.plant.cls(cfg.plant.parts, cfg.dt_s, cfg.substeps, node_rngs(cfg.run.seed)[0])
+        m = self.model
+        self.columns = (_CLOCK + SignalTable.of(("lateness_ns", "ns"), ("rtt_ns", "ns"), ("missed", "1"))
+                        + m.state + m.inputs + m.extras)
+        self.groups = {"groups": {"state": m.state.names, "inputs": m.inputs.names, "extras": m.extras.names}}
+
+    def row(self, tick: int, x: Sequence[float], u: Sequence[float],
+            lateness_ns: int = 0, rtt_ns: int = 0, missed: int = 0) -> list[float]:
+        return [tick, tick / self.cfg.run.control_rate_hz, lateness_ns, rtt_ns, missed,
+                *x, *u, *self.model.extras_row(x, u)]
+
+
+class ControllerCore:
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.law: Any = cfg.controller.cls(cfg.controller.parts, cfg.dt_s, node_rngs(cfg.run.seed)[1])
+        law = self.law
+        self.columns = (_CLOCK + SignalTable.of(("compute_ns", "ns"))
+                        + law.inputs + law.references + law.outputs)
+        self.groups = {"groups": {"inputs": law.inputs.names, "references": law.references.names,
+                                  "outputs": law.outputs.names}}
+        self.state = law.initial_state()
+
+    def step(self, tick: int, y: Sequence[float]) -> tuple[list[float], list[float]]:
+        """(tick, measurement) -> (command, record row without compute time)."""
+        t = tick / self.cfg.run.control_rate_hz
+        ref = self.law.reference(t)
+        self.state, u = self.law.step(self.state, y, ref, t)
+        return u, [tick, t, 0, *y, *ref, *u]
+
+
+def check_cores(cfg: Config) -> None:
+    """Build both cores once, so that a plugin's own checks fail before anything starts."""
+    p, c = PlantCore(cfg), ControllerCore(cfg)
+    for table, other, what in ((p.model.outputs, c.law.inputs, "plant outputs / controller inputs"),
+                               (c.law.outputs, p.model.inputs, "controller outputs / plant inputs")):
+        diff = table.difference(other.to_wire())
+        if diff:
+            raise ValueError(f"{what} do not match: {diff}")
+
+
+@dataclass
+class Outcome:
+    """How one loop ended: written as ``ROLE.node.json`` beside its record."""
+
+    role: str
+    code: int = int(Exit.OK)
+    reason: str = "completed"
+    ticks: int = 0
+    wall_s: float = 0.0
+    frames: dict[str, int] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def write(self, out_dir: Path) -> None:
+        body = {"role": self.role, "exit_code": self.code, "reason": self.reason, "ticks": self.ticks,
+                "wall_s": self.wall_s, "frames": self.frames, **self.extra}
+        (out_dir / f"{self.role}.node.json").write_text(json.dumps(body, indent=1) + "\n")
+
+
+def simulate(cfg: Config, out_dir: Path) -> Outcome:
+    """The offline run: both cores in one process, no sockets, the same tick semantics."""
+    plant, ctrl = PlantCore(cfg), ControllerCore(cfg)
+    model = plant.model
+    prec = Recorder(out_dir / "plant", plant.columns, PLANT_TIMING, plant.groups)
+    crec = Recorder(out_dir / "controller", ctrl.columns, CONTROLLER_TIMING, ctrl.groups)
+    out = Outcome("offline")
+    x = model.initial_state()
+    start = time.perf_counter()
+    try:
+        for k in range(cfg.run.ticks):
+            u, crow = ctrl.step(k, model.measure(x, k))
+            crec.write(crow)
+            prec.write(plant.row(k, x, u))
+            x = model.advance(x, u, k)
+            out.ticks = k + 1
+    finally:
+        out.wall_s = time.perf_counter() - start
+        prec.close()
+        crec.close()
+        out.write(out_dir)
+    return out
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM; the loops check it every tick and every wait slice."""
+
+    def __init__(self) -> None:
+        self.set = False
+        self.signal = ""
+
+    def install(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handler)
+
+    def _handler(self, signum: int, frame: FrameType | None) -> None:
+        self.set = True
+        self.signal = signal.Signals(signum).name
+
+    def __call__(self) -> bool:
+        return self.set
+
+
+def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
+              loop: Callable[[Link, Outcome, StopFlag], None], rx: SignalTable, tx: SignalTable,
+              on_fault: Callable[[str], None]) -> Outcome:
+    """The shell both nodes share: placement, link, handshake, loop, orderly end."""
+    events = EventLog(out_dir / "events.jsonl", role)
+    out = Outcome(role)
+    stop = StopFlag()
+    stop.install()
+    node_cfg = cfg.plant if role == "plant" else cfg.controller
+    try:
+        out.extra["placement"] = apply_placement(role, cpu, node_cfg.rt_priority)
+    except PlacementError as exc:
+        out.code, out.reason = int(Exit.CONFIG), str(exc)
+        events.emit("refused", reason=out.reason)
+        out.write(out_dir)
+        return out
+    try:
+        link = Link(role, endpoint, cfg.link, rx=rx, tx=tx, stop=stop)
+    except LinkError as exc:
+        out.code, out.reason = exc.exit_code, str(exc)
+        events.emit("link_failed", reason=out.reason)
+        out.write(out_dir)
+        return out
+    events.emit("started", endpoint=endpoint, mode=cfg.run.mode, config_hash=cfg.hash)
+    bye = "completed"
+    try:
+        link.handshake(cfg.resolved_shared, cfg.hash)
+        events.emit("handshake", peer=link.peer_role)
+        loop(link, out, stop)
+    except LinkError as exc:
+        out.code, out.reason = exc.exit_code, str(exc)
+        if isinstance(exc, Interrupted) and stop.signal:
+            out.reason = f"interrupted by {stop.signal}"
+        bye = out.reason
+        on_fault(out.reason)
+        events.emit("stopped", reason=out.reason, tick=out.ticks)
+    except Exception as exc:  # an internal fault must still leave a safe, readable run
+        out.code, out.reason = int(Exit.FAILED), f"internal error: {type(exc).__name__}: {exc}"
+        bye = out.reason
+        on_fault(out.reason)
+        events.emit("crashed", reason=out.reason, tick=out.ticks)
+        raise
+    finally:
+        out.frames = dict(link.counters)
+        link.close(reason=bye)
+        out.write(out_dir)
+        events.emit("exit", code=out.code, reason=out.reason, ticks=out.ticks, wall_s=out.wall_s)
+    return out
+
+
+def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
+    core = PlantCore(cfg)
+    model = core.model
+    rec = Recorder(out_dir / "plant", core.columns, PLANT_TIMING, core.groups)
+    events = EventLog(out_dir / "events.jsonl", "plant")
+    state: dict[str, Any] = {"x": model.initial_state(), "tick": 0}
+
+    def loop(link: Link, out: Outcome, stop: StopFlag) -> None:
+        rate, substeps, ticks = cfg.run.control_rate_hz, cfg.substeps, cfg.run.ticks
+        realtime = cfg.run.mode == "realtime"
+        spin_ns = cfg.run.spin_us * 1000
+        x, u = state["x"], model.safe_input()
+        start = time.monotonic_ns() + 2_000_000
+        t0 = time.perf_counter()
+        try:
+            for k in range(ticks):
+                if stop.set:
+                    raise Interrupted("interrupted")
+                lateness = missed = 0
+                next_deadline = None
+                if realtime:
+                    deadline = start + k * NS_PER_S // rate
+                    next_deadline = start + (k + 1) * NS_PER_S // rate
+                    lateness = wait_until(deadline, spin_ns)
+                sent = link.send(k, k * substeps, model.measure(x, k))
+                frame = link.wait_data(k, next_deadline)
+                if frame is None:
+                    missed, rtt = 1, -1
+                else:
+                    rtt = time.monotonic_ns() - sent
+                    u = list(frame.values)
+                    if realtime and lateness > NS_PER_S // rate:
+                        missed = 1
+                rec.write(core.row(k, x, u, lateness, rtt, missed))
+                x = model.advance(x, u, k)
+                state["x"], state["tick"] = x, k + 1
+                out.ticks = k + 1
+        finally:
+            out.wall_s = time.perf_counter() - t0
+
+    def on_fault(reason: str) -> None:
+        safe = model.safe_input()
+        rec.write(core.row(state["tick"], state["x"], safe))
+        events.emit("safe_state", inputs=dict(zip(model.inputs.names, safe)), reason=reason)
+
+    try:
+        return _run_node("plant", cfg, endpoint, out_dir, cpu, loop,
+                         rx=model.inputs, tx=model.outputs, on_fault=on_fault)
+    finally:
+        rec.close()
+
+
+def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
+    core = ControllerCore(cfg)
+    law = core.law
+    rec = Recorder(out_dir / "controller", core.columns, CONTROLLER_TIMING, core.groups)
+    events = EventLog(out_dir / "events.jsonl", "controller")
+
+    def loop(link: Link, out: Outcome, stop: StopFlag) -> None:
+        t0 = time.perf_counter()
+        try:
+            for k in range(cfg.run.ticks):
+                if stop.set:
+                    raise Interrupted("interrupted")
+                frame = link.wait_data(k)
+                assert frame is not None  # no deadline: wait_data returns a frame or raises
+                begin = time.monotonic_ns()
+                u, row = core.step(k, frame.values)
+                sent = link.send(k, frame.due, u, echo_ns=frame.send_ns)
+                row[2] = sent - begin
+                rec.write(row)
+                out.ticks = k + 1
+        finally:
+            out.wall_s = time.perf_counter() - t0
+
+    def on_fault(reason: str) -> None:
+        events.emit("safe_state", outputs="no further commands", reason=reason)
+
+    try:
+        return _run_node("controller", cfg, endpoint, out_dir, cpu, loop,
+                         rx=law.inputs, tx=law.outputs, on_fault=on_fault)
+    finally:
+        rec.close()

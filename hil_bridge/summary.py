@@ -1,0 +1,111 @@
+"""``summary.json`` of a run folder, built from its records and node outcomes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil_bridge import metrics
+from hil_bridge.records import Record, load_record
+
+
+def _load(run_dir: Path, name: str) -> Record | None:
+    return load_record(run_dir / name) if (run_dir / f"{name}.json").exists() else None
+
+
+def _node(run_dir: Path, role: str) -> dict[str, Any] | None:
+    path = run_dir / f"{role}.node.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def completed_rows(rec: Record, ticks: int) -> np.ndarray:
+    """The rows of completed ticks (a fault appends one safe-state row after them)."""
+    return rec.data[:ticks]
+
+
+def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_hash: str = "",
+              verdict: tuple[int, str] | None = None) -> dict[str, Any]:
+    """Compute the summary of ``run_dir`` and write it as ``summary.json``.
+
+    ``verdict`` (exit code, reason) is the supervisor's, when it knows more than the nodes wrote
+    (a node killed by a signal writes nothing).
+    """
+    plant, ctrl = _load(run_dir, "plant"), _load(run_dir, "controller")
+    nodes = {r: n for r in ("plant", "controller", "offline") if (n := _node(run_dir, r)) is not None}
+    ticks = min((n["ticks"] for n in nodes.values()), default=0)
+    wall = max((n["wall_s"] for n in nodes.values()), default=0.0)
+    sim_s = ticks / rate_hz
+    out: dict[str, Any] = {
+        "name": name, "mode": mode, "config_hash": config_hash, "ticks": ticks, "sim_s": sim_s,
+        "wall_s": wall, "realtime_factor": sim_s / wall if wall > 0 else None,
+        "metrics": {}, "commands": {}, "link": {},
+    }
+    if ctrl is not None and ticks > 1:
+        c = ctrl.data[:ticks]
+        t = c[:, ctrl.columns.index("t_s")]
+        truth = plant if plant is not None else ctrl
+        tr = truth.data[:ticks]
+        for col in ctrl.groups.get("references", ()):
+            axis = col[: -len("_ref")] if col.endswith("_ref") else None
+            if axis and axis in truth.columns:
+                out["metrics"][axis] = metrics.tracking(t, c[:, ctrl.columns.index(col)],
+                                                        tr[:, truth.columns.index(axis)])
+        for col in ctrl.groups.get("outputs", ()):
+            out["commands"][col] = metrics.effort(t, c[:, ctrl.columns.index(col)])
+    if plant is not None and ticks > 0:
+        p = plant.data[:ticks]
+        rtt = p[:, plant.columns.index("rtt_ns")]
+        late = p[:, plant.columns.index("lateness_ns")]
+        missed = int(p[:, plant.columns.index("missed")].sum())
+        link: dict[str, Any] = {"rtt": metrics.percentiles_us(rtt), "missed": missed,
+                                "miss_rate": missed / ticks}
+        if mode == "realtime":
+            link["lateness"] = metrics.percentiles_us(late)
+        if ctrl is not None and "compute_ns" in ctrl.columns and len(ctrl) >= ticks:
+            compute = ctrl.data[:ticks, ctrl.columns.index("compute_ns")]
+            link["transport"] = metrics.percentiles_us(np.where(rtt >= 0, rtt - compute, -1.0))
+        out["link"] = link
+    out["link"]["frames"] = {r: n.get("frames", {}) for r, n in nodes.items() if r != "offline"}
+    failed = {r: n for r, n in nodes.items() if n["exit_code"] != 0}
+    first = next(iter(failed.items()), None)
+    out["exit"] = {
+        "code": first[1]["exit_code"] if first else 0,
+        "reason": f"{first[0]}: {first[1]['reason']}" if first else "completed",
+        "nodes": {r: {"code": n["exit_code"], "reason": n["reason"]} for r, n in nodes.items()},
+    }
+    if verdict is not None:
+        out["exit"]["code"], out["exit"]["reason"] = verdict
+    out = metrics.as_jsonable(out)
+    (run_dir / "summary.json").write_text(json.dumps(out, indent=1) + "\n")
+    return out
+
+
+def _fmt(v: Any, unit: str = "") -> str:
+    return "-" if v is None else f"{v:.4g}{unit}"
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    lines = [f"run {s.get('name') or '?'}: {s['mode']}, {s['ticks']} ticks = {s['sim_s']:g} s simulated "
+             f"in {s['wall_s']:.3f} s (real-time factor {_fmt(s.get('realtime_factor'))})"]
+    if s["metrics"]:
+        lines.append("tracking    max|e|      rms        IAE        ITAE       ss-error")
+        for axis, m in s["metrics"].items():
+            lines.append(f"  {axis:<8}{_fmt(m['max_abs_error']):>9}  {_fmt(m['rms_error']):>9}  "
+                         f"{_fmt(m['iae']):>9}  {_fmt(m['itae']):>9}  {_fmt(m['steady_state_error']):>9}")
+    link = s.get("link", {})
+    if "rtt" in link:
+        r = link["rtt"]
+        lines.append(f"link round trip: p50 {_fmt(r['p50_us'], ' us')}, p99 {_fmt(r['p99_us'], ' us')}, "
+                     f"max {_fmt(r['max_us'], ' us')}; missed ticks {link['missed']}")
+    if "lateness" in link:
+        r = link["lateness"]
+        lines.append(f"tick lateness: p50 {_fmt(r['p50_us'], ' us')}, p99 {_fmt(r['p99_us'], ' us')}, "
+                     f"max {_fmt(r['max_us'], ' us')}, miss rate {link['miss_rate']:.3%}")
+    dropped = {f"{r}.{k}": v for r, c in link.get("frames", {}).items() for k, v in c.items() if v}
+    if dropped:
+        lines.append("dropped frames: " + ", ".join(f"{k}={v}" for k, v in sorted(dropped.items())))
+    lines.append(f"exit {s['exit']['code']}: {s['exit']['reason']}")
+    return "\n".join(lines)

@@ -1,0 +1,185 @@
+"""The thesis's quadrotor: 6 DOF, Euler angles, z up, first-order rotors, and its mixer.
+
+Model and parameter set after Madani & Benallegue, as given in
+``shared/reference/plants-and-controllers.md`` section 1::
+
+    phi''  = a1 th' psi' + a2 phi'^2 + a3 Wr th' + b1 U2
+    th''   = a4 phi' psi' + a5 th'^2 + a6 Wr phi' + b2 U3
+    psi''  = a7 phi' th' + a8 psi'^2 + b3 U4
+    x''    = a9 x' + ux U1/m,  y'' = a10 y' + uy U1/m,  z'' = a11 z' + cos(phi) cos(th) U1/m - g
+
+The plant's input is (U1, U2, U3, U4). The mixer inverts the rotor map, clips each w^2 to
+[w_min^2, w_max^2], and the rotors follow their commands with a first-order lag.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from hil_bridge.constants import GRAVITY_M_S2
+from hil_bridge.interfaces import ConfigTypes
+from hil_bridge.signals import SignalTable
+from plant_node.integrators import INTEGRATORS, Derivatives
+
+POSITIVE = {"min_exclusive": 0.0}
+NON_NEGATIVE = {"min": 0.0}
+
+
+@dataclass(frozen=True)
+class QuadrotorParams:
+    """Physical parameters (Madani & Benallegue's set, as in the reference's table 1)."""
+
+    mass_kg: float = field(default=0.486, metadata=POSITIVE)
+    arm_length_m: float = field(default=0.25, metadata=POSITIVE)
+    inertia_x_kg_m2: float = field(default=3.8278e-3, metadata=POSITIVE)
+    inertia_y_kg_m2: float = field(default=3.8278e-3, metadata=POSITIVE)
+    inertia_z_kg_m2: float = field(default=7.6566e-3, metadata=POSITIVE)
+    rotor_inertia_kg_m2: float = field(default=2.8385e-5, metadata=NON_NEGATIVE)
+    thrust_coeff_n_s2: float = field(default=2.9842e-5, metadata=POSITIVE)
+    drag_coeff_n_m_s2: float = field(default=3.2320e-7, metadata=POSITIVE)
+    rot_friction_x_n_m_s2: float = field(default=5.5670e-4, metadata=NON_NEGATIVE)
+    rot_friction_y_n_m_s2: float = field(default=5.5670e-4, metadata=NON_NEGATIVE)
+    rot_friction_z_n_m_s2: float = field(default=6.3540e-4, metadata=NON_NEGATIVE)
+    trans_drag_x_n_s_m: float = field(default=5.5670e-4, metadata=NON_NEGATIVE)
+    trans_drag_y_n_s_m: float = field(default=5.5670e-4, metadata=NON_NEGATIVE)
+    trans_drag_z_n_s_m: float = field(default=6.3540e-4, metadata=NON_NEGATIVE)
+    motor_tau_s: float = field(default=0.02, metadata=POSITIVE)
+    """Rotor time constant ("tens of ms" in the reference); 20 ms chosen."""
+    rotor_speed_min_rad_s: float = field(default=0.0, metadata=NON_NEGATIVE)
+    rotor_speed_max_rad_s: float = field(default=400.0, metadata=POSITIVE)
+    """About twice the hover speed (~200 rad/s), i.e. four times the hover thrust."""
+    integrator: str = field(default="rk4", metadata={"choices": tuple(INTEGRATORS)})
+
+    def hover_speed_rad_s(self) -> float:
+        """w = sqrt(m g / 4 b): the rotor speed at which thrust balances weight."""
+        return math.sqrt(self.mass_kg * GRAVITY_M_S2 / (4.0 * self.thrust_coeff_n_s2))
+
+
+@dataclass(frozen=True)
+class QuadrotorInitial:
+    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    attitude_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Roll phi, pitch theta, yaw psi."""
+    velocity_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    angular_rate_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Euler-angle rates (phi', theta', psi'), as in the model."""
+    rotors_at_hover: bool = True
+    """Start with every rotor at the hover speed (else at rest)."""
+
+
+def make_derivatives(p: QuadrotorParams) -> Derivatives:
+    """The model as a pure function ``f(t, x, w_cmd) -> x'`` with the parameters bound.
+
+    ``x`` is laid out as ``QuadrotorPlant.state``; ``w_cmd`` holds the four rotor speed commands
+    (rad/s), already clipped by the mixer.
+    """
+    ix, iy, iz = p.inertia_x_kg_m2, p.inertia_y_kg_m2, p.inertia_z_kg_m2
+    a1, a2, a3 = (iy - iz) / ix, -p.rot_friction_x_n_m_s2 / ix, -p.rotor_inertia_kg_m2 / ix
+    a4, a5, a6 = (iz - ix) / iy, -p.rot_friction_y_n_m_s2 / iy, p.rotor_inertia_kg_m2 / iy
+    a7, a8 = (ix - iy) / iz, -p.rot_friction_z_n_m_s2 / iz
+    m = p.mass_kg
+    a9, a10, a11 = -p.trans_drag_x_n_s_m / m, -p.trans_drag_y_n_s_m / m, -p.trans_drag_z_n_s_m / m
+    b1, b2, b3 = p.arm_length_m / ix, p.arm_length_m / iy, 1.0 / iz
+    b, d, g, inv_tau = p.thrust_coeff_n_s2, p.drag_coeff_n_m_s2, GRAVITY_M_S2, 1.0 / p.motor_tau_s
+    cos, sin = math.cos, math.sin
+
+    def f(t: float, x: Sequence[float], w_cmd: Sequence[float]) -> list[float]:
+        phi, th, psi = x[3], x[4], x[5]
+        vx, vy, vz, dphi, dth, dpsi = x[6], x[7], x[8], x[9], x[10], x[11]
+        w1, w2, w3, w4 = x[12], x[13], x[14], x[15]
+        s1, s2, s3, s4 = w1 * w1, w2 * w2, w3 * w3, w4 * w4
+        u1 = b * (s1 + s2 + s3 + s4)
+        u2 = b * (s4 - s2)
+        u3 = b * (s3 - s1)
+        u4 = d * (-s1 + s2 - s3 + s4)
+        wr = w1 - w2 + w3 - w4
+        cphi, sphi, cth, sth, cpsi, spsi = cos(phi), sin(phi), cos(th), sin(th), cos(psi), sin(psi)
+        thrust = u1 / m
+        return [
+            vx, vy, vz, dphi, dth, dpsi,
+            a9 * vx + (cphi * sth * cpsi + sphi * spsi) * thrust,
+            a10 * vy + (cphi * sth * spsi - sphi * cpsi) * thrust,
+            a11 * vz + cphi * cth * thrust - g,
+            a1 * dth * dpsi + a2 * dphi * dphi + a3 * wr * dth + b1 * u2,
+            a4 * dphi * dpsi + a5 * dth * dth + a6 * wr * dphi + b2 * u3,
+            a7 * dphi * dth + a8 * dpsi * dpsi + b3 * u4,
+            (w_cmd[0] - w1) * inv_tau, (w_cmd[1] - w2) * inv_tau,
+            (w_cmd[2] - w3) * inv_tau, (w_cmd[3] - w4) * inv_tau,
+        ]
+
+    return f
+
+
+def mix(p: QuadrotorParams, u: Sequence[float]) -> list[float]:
+    """Invert the rotor map: (U1, U2, U3, U4) -> rotor speed commands w1..w4 in rad/s.
+
+    Solves ``U1 = b sum(w^2)``, ``U2 = b (w4^2 - w2^2)``, ``U3 = b (w3^2 - w1^2)``,
+    ``U4 = d (-w1^2 + w2^2 - w3^2 + w4^2)`` for w^2, then clips w^2 to the speed limits.
+    """
+    a = u[0] / p.thrust_coeff_n_s2
+    bb = u[1] / p.thrust_coeff_n_s2
+    c = u[2] / p.thrust_coeff_n_s2
+    dd = u[3] / p.drag_coeff_n_m_s2
+    even, odd = 0.5 * (a + dd), 0.5 * (a - dd)  # s2 + s4, s1 + s3
+    squares = (0.5 * (odd - c), 0.5 * (even - bb), 0.5 * (odd + c), 0.5 * (even + bb))
+    lo, hi = p.rotor_speed_min_rad_s ** 2, p.rotor_speed_max_rad_s ** 2
+    return [math.sqrt(min(max(s, lo), hi)) for s in squares]
+
+
+class QuadrotorPlant:
+    """The quadrotor as the bridge sees it: full state measured, (U1..U4) in."""
+
+    state: ClassVar[SignalTable] = SignalTable.of(
+        ("x", "m"), ("y", "m"), ("z", "m"),
+        ("phi", "rad"), ("theta", "rad"), ("psi", "rad"),
+        ("vx", "m/s"), ("vy", "m/s"), ("vz", "m/s"),
+        ("phi_dot", "rad/s"), ("theta_dot", "rad/s"), ("psi_dot", "rad/s"),
+        ("w1", "rad/s"), ("w2", "rad/s"), ("w3", "rad/s"), ("w4", "rad/s"),
+    )
+    outputs: ClassVar[SignalTable] = SignalTable(state.signals[:12])
+    inputs: ClassVar[SignalTable] = SignalTable.of(("U1", "N"), ("U2", "N"), ("U3", "N"), ("U4", "N m"))
+    extras: ClassVar[SignalTable] = SignalTable.of(
+        ("w1_cmd", "rad/s"), ("w2_cmd", "rad/s"), ("w3_cmd", "rad/s"), ("w4_cmd", "rad/s"))
+
+    @classmethod
+    def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
+        return {"params": QuadrotorParams, "initial": QuadrotorInitial}
+
+    def __init__(self, parts: Mapping[str, Any], dt_s: float, substeps: int,
+                 rng: np.random.Generator) -> None:
+        self.params: QuadrotorParams = parts["params"]
+        self.initial: QuadrotorInitial = parts["initial"]
+        self.dt_s = dt_s
+        self.substeps = substeps
+        self.h = dt_s / substeps
+        self._f = make_derivatives(self.params)
+        self._step = INTEGRATORS[self.params.integrator]
+
+    def initial_state(self) -> list[float]:
+        i = self.initial
+        w0 = self.params.hover_speed_rad_s() if i.rotors_at_hover else 0.0
+        return [*i.position_m, *i.attitude_rad, *i.velocity_m_s, *i.angular_rate_rad_s, w0, w0, w0, w0]
+
+    def advance(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
+        w_cmd = mix(self.params, u)
+        f, step, h = self._f, self._step, self.h
+        base = tick * self.substeps
+        xs = list(x)
+        for j in range(self.substeps):
+            xs = step(f, (base + j) * h, xs, w_cmd, h)
+        return xs
+
+    def measure(self, x: Sequence[float], tick: int) -> list[float]:
+        return list(x[:12])
+
+    def extras_row(self, x: Sequence[float], u: Sequence[float]) -> list[float]:
+        return mix(self.params, u)
+
+    def safe_input(self) -> list[float]:
+        """Motors off: zero thrust and torques, so the mixer commands every rotor to w_min."""
+        return [0.0, 0.0, 0.0, 0.0]
