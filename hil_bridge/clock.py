@@ -10,13 +10,18 @@ class PlacementError(Exception):
     """The OS refused a requested placement; the message says what to change."""
 
 
+def check_cpu(role: str, cpu: int) -> None:
+    """Refuse a CPU this process may not run on (before anything starts)."""
+    allowed = os.sched_getaffinity(0)
+    if cpu >= 0 and cpu not in allowed:
+        raise PlacementError(f"{role}.cpu = {cpu}: processes here may run only on CPUs "
+                             f"{sorted(allowed)}; choose one of them or -1")
+
+
 def apply_placement(role: str, cpu: int, rt_priority: int) -> dict[str, int]:
     """Pin this process to ``cpu`` (unless -1) and ask for SCHED_FIFO ``rt_priority`` (unless 0)."""
     if cpu >= 0:
-        allowed = os.sched_getaffinity(0)
-        if cpu not in allowed:
-            raise PlacementError(f"{role}.cpu = {cpu}: this process may run only on CPUs "
-                                 f"{sorted(allowed)}; choose one of them or -1")
+        check_cpu(role, cpu)
         os.sched_setaffinity(0, {cpu})
     if rt_priority > 0:
         try:

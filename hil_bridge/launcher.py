@@ -14,10 +14,15 @@ from types import FrameType
 
 import tomli_w
 
+from hil_bridge.clock import PlacementError, check_cpu
 from hil_bridge.config import Config
 from hil_bridge.exits import Exit
+from hil_bridge.link import EndpointError, ensure_endpoint_free
 from hil_bridge.records import EventLog
 from hil_bridge.summary import format_summary, summarize
+
+START_FAILURES = frozenset({int(Exit.CONFIG), int(Exit.ENDPOINT)})
+"""Exit codes of a node that failed before it could reach its peer."""
 
 GRACE_S = 3.0
 """After one node fails, how long beyond the link timeout the other may take to notice."""
@@ -79,6 +84,17 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     config_path = write_config(cfg, run_dir)
     endpoint = auto_endpoint(cfg, private=True)
     cpus = placement(cfg)
+    try:
+        ensure_endpoint_free(endpoint)
+    except EndpointError as exc:
+        print(f"hil run: {exc}; nothing was started", file=sys.stderr)
+        return int(Exit.ENDPOINT)
+    try:
+        for role, cpu in cpus.items():
+            check_cpu(role, cpu)
+    except PlacementError as exc:
+        print(f"hil run: {exc}; nothing was started", file=sys.stderr)
+        return int(Exit.CONFIG)
     events = EventLog(run_dir / "events.jsonl", "launcher")
     events.emit("launch", endpoint=endpoint, placement=cpus, mode=cfg.run.mode)
     procs: dict[str, subprocess.Popen[bytes]] = {}
@@ -108,6 +124,10 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
                 if rc is not None and rc != 0 and first_failure is None:
                     first_failure, failed_at = (role, rc), time.monotonic()
                     events.emit("child_failed", role=role, status=_describe_exit(rc))
+                    if rc in START_FAILURES:  # it never reached its peer: stop the other at once
+                        for other in procs.values():
+                            if other.poll() is None:
+                                other.send_signal(signal.SIGINT)
             waited = time.monotonic() - failed_at
             if first_failure and waited > cfg.link.timeout_s + GRACE_S:
                 for role, p in procs.items():

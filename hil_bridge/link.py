@@ -53,7 +53,24 @@ class Interrupted(LinkError):
 
 
 def ensure_endpoint_free(endpoint: str) -> None:
-    """Refuse an ``ipc://`` path another live process listens on (libzmq would take it over)."""
+    """Refuse an endpoint another live process listens on.
+
+    An ``ipc://`` path is probed with a connect, since libzmq would silently take it over; a
+    ``tcp://`` address is tried with a bind of a plain socket.
+    """
+    if endpoint.startswith("tcp://"):
+        host, _, port = endpoint[len("tcp://"):].rpartition(":")
+        if not port.isdigit():
+            raise EndpointError(f"endpoint {endpoint}: expected tcp://HOST:PORT")
+        host = "0.0.0.0" if host in ("*", "") else host.strip("[]")
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as libzmq does
+            try:
+                probe.bind((host, int(port)))
+            except OSError as exc:
+                raise EndpointError(f"endpoint {endpoint} cannot be bound: {exc.strerror}") from None
+        return
     if not endpoint.startswith("ipc://"):
         return
     path = endpoint[len("ipc://"):]
@@ -123,7 +140,7 @@ class Link:
             else:
                 self.sock.send_multipart((self.peer, payload))
         except zmq.ZMQError as exc:
-            raise PeerLost(f"cannot send to the {self.peer_role}: {exc.strerror}") from None
+            raise PeerLost(f"the {self.peer_role} is gone: its connection closed ({exc.strerror})") from None
         self.last_tx_ns = time.monotonic_ns()
 
     def send(self, tick: int, due: int, values: list[float], echo_ns: int = 0) -> int:

@@ -113,7 +113,8 @@ class EventLog:
         self.path, self.source = path, source
 
     def emit(self, event: str, **fields: Any) -> None:
-        line = json.dumps({"wall_time": time.time(), "source": self.source, "event": event, **fields})
+        line = json.dumps({"wall_time": time.time(), "source": self.source, "pid": os.getpid(),
+                           "event": event, **fields})
         # One write per line with O_APPEND keeps lines from several processes whole.
         fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         try:

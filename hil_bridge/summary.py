@@ -21,11 +21,6 @@ def _node(run_dir: Path, role: str) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def completed_rows(rec: Record, ticks: int) -> np.ndarray:
-    """The rows of completed ticks (a fault appends one safe-state row after them)."""
-    return rec.data[:ticks]
-
-
 def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_hash: str = "",
               verdict: tuple[int, str] | None = None) -> dict[str, Any]:
     """Compute the summary of ``run_dir`` and write it as ``summary.json``.
@@ -44,10 +39,10 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
         "metrics": {}, "commands": {}, "link": {},
     }
     if ctrl is not None and ticks > 1:
-        c = ctrl.data[:ticks]
-        t = c[:, ctrl.columns.index("t_s")]
         truth = plant if plant is not None else ctrl
-        tr = truth.data[:ticks]
+        rows = min(ticks, len(ctrl), len(truth))  # a killed node's record ends at its last flush
+        c, tr = ctrl.data[:rows], truth.data[:rows]
+        t = c[:, ctrl.columns.index("t_s")]
         for col in ctrl.groups.get("references", ()):
             axis = col[: -len("_ref")] if col.endswith("_ref") else None
             if axis and axis in truth.columns:
@@ -56,16 +51,16 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
         for col in ctrl.groups.get("outputs", ()):
             out["commands"][col] = metrics.effort(t, c[:, ctrl.columns.index(col)])
     if plant is not None and ticks > 0:
-        p = plant.data[:ticks]
+        p = plant.data[:min(ticks, len(plant))]
         rtt = p[:, plant.columns.index("rtt_ns")]
         late = p[:, plant.columns.index("lateness_ns")]
         missed = int(p[:, plant.columns.index("missed")].sum())
         link: dict[str, Any] = {"rtt": metrics.percentiles_us(rtt), "missed": missed,
-                                "miss_rate": missed / ticks}
+                                "miss_rate": missed / len(p)}
         if mode == "realtime":
             link["lateness"] = metrics.percentiles_us(late)
-        if ctrl is not None and "compute_ns" in ctrl.columns and len(ctrl) >= ticks:
-            compute = ctrl.data[:ticks, ctrl.columns.index("compute_ns")]
+        if ctrl is not None and "compute_ns" in ctrl.columns and len(ctrl) >= len(p):
+            compute = ctrl.data[:len(p), ctrl.columns.index("compute_ns")]
             link["transport"] = metrics.percentiles_us(np.where(rtt >= 0, rtt - compute, -1.0))
         out["link"] = link
     out["link"]["frames"] = {r: n.get("frames", {}) for r, n in nodes.items() if r != "offline"}

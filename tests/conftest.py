@@ -1,0 +1,84 @@
+"""Shared helpers: real processes started and always stopped by the test that starts them."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "configs"
+QUAD = CONFIGS / "quadrotor-pid.toml"
+
+
+def hil(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    """Run the ``hil`` command to completion (bounded by ``timeout``)."""
+    return subprocess.run([sys.executable, "-m", "hil_bridge.cli", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+class Processes:
+    """Processes started by one test; all of them are killed when the test ends."""
+
+    def __init__(self) -> None:
+        self.started: list[subprocess.Popen[str]] = []
+
+    def start(self, *args: str) -> subprocess.Popen[str]:
+        p = subprocess.Popen([sys.executable, "-m", "hil_bridge.cli", *args], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        self.started.append(p)
+        return p
+
+    def stop_all(self) -> None:
+        for p in self.started:
+            if p.poll() is None:
+                p.kill()
+            p.communicate(timeout=10)
+
+
+@pytest.fixture
+def procs() -> Iterator[Processes]:
+    ps = Processes()
+    try:
+        yield ps
+    finally:
+        ps.stop_all()
+
+
+def events(run: Path) -> list[dict[str, object]]:
+    path = run / "events.jsonl"
+    return [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
+
+
+def wait_for(predicate: object, timeout: float, what: str) -> None:
+    """Poll ``predicate`` (a callable) until true; fail the test after ``timeout`` seconds."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():  # type: ignore[operator]
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def node_pid(run: Path, role: str) -> int | None:
+    for e in events(run):
+        if e["source"] == role and e["event"] == "started":
+            return int(e["pid"])  # type: ignore[call-overload]
+    return None
+
+
+def record_rows(run: Path, name: str) -> int:
+    path = run / f"{name}.f64"
+    cols = len(json.loads((run / f"{name}.json").read_text())["columns"]) if path.exists() else 1
+    return path.stat().st_size // (8 * cols) if path.exists() else 0
+
+
+def kill(pid: int, sig: int = signal.SIGKILL) -> None:
+    os.kill(pid, sig)

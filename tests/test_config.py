@@ -1,0 +1,155 @@
+"""Configuration errors name the file, the key and what is expected, before anything starts."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pytest
+from conftest import CONFIGS, QUAD, hil
+
+from hil_bridge import config
+from hil_bridge.config import ConfigError
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    return p
+
+
+def quad_with(tmp_path: Path, **edits: str) -> Path:
+    """The quadrotor config with lines replaced (``key=new line``) or appended."""
+    text = QUAD.read_text()
+    for old, new in edits.items():
+        text = text.replace(old, new)
+    return write(tmp_path, text)
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_config_loads(path: Path) -> None:
+    cfg = config.load(path)
+    assert cfg.run.ticks > 0
+
+
+def expect(path: Path, key: str, fragment: str, overrides: tuple[str, ...] = ()) -> None:
+    with pytest.raises(ConfigError) as info:
+        config.load(path, overrides)
+    err = info.value
+    assert err.source == str(path)
+    assert err.key == key
+    assert fragment in err.expected
+    assert str(path) in str(err) and key in str(err)
+
+
+def test_unknown_key(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{"mass_kg = 0.486": "mass_kgs = 0.486"})
+    expect(p, "plant.params.mass_kgs", "unknown key")
+
+
+def test_unknown_key_in_a_nested_gain_table(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{"kp = 2.25\nki = 0.1": "kp = 2.25\nkii = 0.1"})
+    expect(p, "controller.params.x.kii", "unknown key")
+
+
+def test_wrong_type(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{"control_rate_hz = 1000": 'control_rate_hz = "fast"'})
+    expect(p, "run.control_rate_hz", "an integer")
+
+
+def test_wrong_list_length(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{"position_m = [1.0, 0.0, 0.0]": "position_m = [1.0, 0.0]"})
+    expect(p, "plant.initial.position_m", "a list of 3")
+
+
+def test_missing_value(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{"duration_s = 20.0\n": ""})
+    expect(p, "run.duration_s", "missing value")
+
+
+def test_missing_model(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{'model = "quadrotor"\n': ""})
+    expect(p, "plant.model", "missing value")
+
+
+def test_unknown_model_lists_the_known_ones(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{'model = "quadrotor"': 'model = "quadcopter"'})
+    expect(p, "plant.model", "quadrotor")
+
+
+def test_unknown_trajectory_kind(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{'kind = "helix"': 'kind = "spiral"'})
+    expect(p, "controller.trajectory.kind", "helix")
+
+
+def test_out_of_range_value(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{"mass_kg = 0.486": "mass_kg = -1.0"})
+    expect(p, "plant.params.mass_kg", "> 0")
+
+
+def test_control_rate_must_divide_the_plant_rate(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{"rate_hz = 1000 ": "rate_hz = 1500 "})
+    expect(p, "plant.rate_hz", "whole multiple of run.control_rate_hz")
+
+
+def test_duration_must_be_whole_ticks(tmp_path: Path) -> None:
+    expect(QUAD, "run.duration_s", "whole number of control ticks", ("run.duration_s=1.0005",))
+
+
+def test_syntax_error_names_the_file(tmp_path: Path) -> None:
+    expect(write(tmp_path, "[run\n"), "(syntax)", "valid TOML")
+
+
+def test_set_overrides_a_value_and_changes_the_hash() -> None:
+    base = config.load(QUAD)
+    cfg = config.load(QUAD, ["plant.params.mass_kg=0.5", 'run.mode="realtime"'])
+    assert cfg.plant.parts["params"].mass_kg == 0.5
+    assert cfg.run.mode == "realtime"
+    assert cfg.hash != base.hash
+
+
+def test_set_of_a_local_key_keeps_the_hash() -> None:
+    """Endpoint and CPU differ between two machines; they must not break the handshake."""
+    cfg = config.load(QUAD, ['link.endpoint="tcp://127.0.0.1:7000"', "plant.cpu=0"])
+    assert cfg.hash == config.load(QUAD).hash
+
+
+def test_set_of_an_unknown_key_is_refused() -> None:
+    expect(QUAD, "run.duratoin_s", "unknown key", ("run.duratoin_s=3",))
+
+
+def test_a_partial_gain_table_keeps_the_other_defaults(tmp_path: Path) -> None:
+    cfg = config.load(QUAD, ["controller.params.phi.kp=100.0"])
+    gains = cfg.controller.parts["params"].phi
+    assert gains.kp == 100.0 and gains.kd == 24.0  # kd from the cascade's default, not zero
+
+
+def test_resolved_config_reloads_to_the_same_config(tmp_path: Path) -> None:
+    import tomli_w
+    cfg = config.load(QUAD)
+    p = tmp_path / "resolved.toml"
+    p.write_text(tomli_w.dumps(dict(cfg.resolved)))
+    again = config.load(p)
+    assert again.resolved == cfg.resolved and again.hash == cfg.hash
+    assert tomllib.loads(p.read_text())["plant"]["params"]["motor_tau_s"] == 0.02
+
+
+def test_hil_check_exits_2_and_names_file_and_key(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{"timeout_s = 2.0": "timeout_s = 0"})
+    r = hil("check", str(p))
+    assert r.returncode == 2
+    assert f"{p}: link.timeout_s: expected a value > 0" in r.stderr
+
+
+def test_hil_run_with_a_bad_config_starts_nothing(tmp_path: Path) -> None:
+    p = quad_with(tmp_path, **{"rate_hz = 1000 ": "rate_hz = 999 "})
+    out = tmp_path / "run"
+    r = hil("run", str(p), "--out", str(out))
+    assert r.returncode == 2 and "plant.rate_hz" in r.stderr
+    assert not out.exists()
+
+
+def test_hil_check_accepts_the_default() -> None:
+    r = hil("check", str(QUAD))
+    assert r.returncode == 0, r.stderr
+    assert "20000 ticks" in r.stdout

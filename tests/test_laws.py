@@ -1,0 +1,81 @@
+"""The PID cascade's pieces and the trajectories."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from controller_node.pid import PidGains, pid_step
+from controller_node.quadrotor_pid import attitude_references, wrap_angle
+from controller_node.trajectories import Helix, Step, VerticalTakeoffLanding
+from hil_bridge.constants import GRAVITY_M_S2
+
+
+@pytest.mark.parametrize("accel", [(0.5, -0.3, 0.2), (-1.0, 2.0, -1.5), (0.0, 0.0, 0.0)])
+@pytest.mark.parametrize("psi_d", [0.0, 0.7, -2.5])
+def test_inverse_kinematics_reproduce_the_requested_acceleration(accel: tuple[float, float, float],
+                                                                 psi_d: float) -> None:
+    """Feeding (U1, phi_d, th_d) back into the model's translational equations gives (vx, vy, vz)."""
+    m = 0.486
+    u1, phi, th = attitude_references(m, *accel, psi_d, max_tilt=1.2)
+    ux = math.cos(phi) * math.sin(th) * math.cos(psi_d) + math.sin(phi) * math.sin(psi_d)
+    uy = math.cos(phi) * math.sin(th) * math.sin(psi_d) - math.sin(phi) * math.cos(psi_d)
+    got = (ux * u1 / m, uy * u1 / m, math.cos(phi) * math.cos(th) * u1 / m - GRAVITY_M_S2)
+    assert got == pytest.approx(accel, abs=1e-12)
+
+
+def test_tilt_is_limited() -> None:
+    _, phi, th = attitude_references(0.486, 50.0, 50.0, 0.0, 0.0, max_tilt=0.3)
+    assert abs(phi) <= 0.3 + 1e-12 and abs(th) <= 0.3 + 1e-12
+
+
+def test_pid_integral_is_clamped() -> None:
+    g = PidGains(kp=0.0, ki=2.0, kd=0.0, integral_limit=0.5)
+    integral, out = 0.0, 0.0
+    for _ in range(10_000):
+        integral, out = pid_step(g, integral, 1.0, 0.0, 0.001)
+    assert out == pytest.approx(0.5)  # 10 s of unit error would give 20 without the clamp
+    integral, out = pid_step(g, integral, -1.0, 0.0, 0.001)
+    assert out < 0.5  # and it unwinds at once
+
+
+def test_pid_terms() -> None:
+    g = PidGains(kp=2.0, ki=0.0, kd=3.0)
+    assert pid_step(g, 0.0, 0.5, -0.1, 0.01)[1] == pytest.approx(2.0 * 0.5 + 3.0 * -0.1)
+
+
+def test_wrap_angle() -> None:
+    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_angle(-3 * math.pi / 2) == pytest.approx(math.pi / 2)
+    assert wrap_angle(0.3) == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize("traj", [Helix(radius_m=1.5, angular_rate_rad_s=0.8, climb_rate_m_s=0.2),
+                                  VerticalTakeoffLanding(height_m=2.0, climb_s=2.0, hold_s=1.0)])
+def test_reference_derivatives_match_finite_differences(traj: object) -> None:
+    """The analytic first and second derivatives agree with central differences (error O(h^2))."""
+    h = 1e-4
+    for t in (0.3, 1.1, 2.7, 4.9):
+        r0, rp, rm = (traj.reference(t + d) for d in (0.0, h, -h))  # type: ignore[attr-defined]
+        for i in range(4):
+            assert r0[4 + i] == pytest.approx((rp[i] - rm[i]) / (2 * h), abs=1e-6)
+            assert r0[8 + i] == pytest.approx((rp[i] - 2 * r0[i] + rm[i]) / h**2, abs=1e-3)
+
+
+def test_helix_starts_at_its_radius_and_climbs() -> None:
+    h = Helix(radius_m=1.0, angular_rate_rad_s=0.5, climb_rate_m_s=0.1, z0_m=0.2)
+    assert h.reference(0.0)[:3] == pytest.approx([1.0, 0.0, 0.2])
+    assert h.reference(10.0)[2] == pytest.approx(1.2)
+
+
+def test_step_jumps_once() -> None:
+    s = Step(start=(0.0, 0.0, 1.0, 0.0), target=(1.0, 0.0, 1.0, 0.0), at_s=2.0)
+    assert s.reference(1.999)[0] == 0.0 and s.reference(2.0)[0] == 1.0
+
+
+def test_vtol_lands_where_it_took_off() -> None:
+    v = VerticalTakeoffLanding(height_m=1.0, takeoff_at_s=0.5, climb_s=3.0, hold_s=4.0)
+    assert v.reference(0.0)[2] == 0.0
+    assert v.reference(5.0)[2] == pytest.approx(1.0)
+    assert v.reference(20.0)[2] == pytest.approx(0.0, abs=1e-12)
