@@ -78,6 +78,12 @@ def loop_run(overrides: list[str], mode: str = "lockstep") -> dict[str, object]:
     return summary
 
 
+def fifo_allowed() -> bool:
+    """Whether this process may ask for SCHED_FIFO (asked in a child, so this one is unchanged)."""
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0
+
+
 def plant_cost_us(n: int) -> float:
     cfg = config.load(CONFIG)
     core = PlantCore(cfg)
@@ -102,16 +108,21 @@ def main(quick: bool = False) -> int:
         ticks_s = float(s["ticks"]) / float(s["wall_s"])  # type: ignore[arg-type]
         print(f"   {name:<12}{pp:>14.0f}{ticks_s:>15.0f}{ticks_s / pp:>8.2f}{ticks_s / 1000:>13.1f}")
 
-    print(f"\n2. realtime pacing, {rt_s:g} s each (both nodes on CPU {same})")
-    print(f"   {'rate':<10}{'p50 us':>9}{'p99 us':>9}{'max us':>9}{'missed':>9}{'miss rate':>11}")
+    print(f"\n2. realtime pacing, {rt_s:g} s each (both nodes on CPU {same}); lateness of the tick start")
+    print(f"   {'rate':<8}{'scheduling':<14}{'p50 us':>9}{'p99 us':>10}{'max us':>11}"
+          f"{'missed':>9}{'miss rate':>11}")
+    policies = [("ordinary", 0)] + ([("SCHED_FIFO 50", 50)] if fifo_allowed() else [])
     for rate in (1000, 10000):
-        s = loop_run([f"run.duration_s={rt_s}", f"run.control_rate_hz={rate}", f"plant.rate_hz={rate}"],
-                     mode="realtime")
-        link = s["link"]
-        assert isinstance(link, dict)
-        late = link["lateness"]
-        print(f"   {rate:<10}{late['p50_us']:>9.1f}{late['p99_us']:>9.1f}{late['max_us']:>9.1f}"
-              f"{link['missed']:>9}{link['miss_rate']:>11.3%}")
+        for policy, prio in policies:
+            s = loop_run([f"run.duration_s={rt_s}", f"run.control_rate_hz={rate}", f"plant.rate_hz={rate}",
+                          f"plant.rt_priority={prio}", f"controller.rt_priority={prio}"], mode="realtime")
+            link = s["link"]
+            assert isinstance(link, dict)
+            late = link["lateness"]
+            print(f"   {rate:<8}{policy:<14}{late['p50_us']:>9.1f}{late['p99_us']:>10.1f}"
+                  f"{late['max_us']:>11.1f}{link['missed']:>9}{link['miss_rate']:>11.3%}")
+    if not fifo_allowed():
+        print("   (SCHED_FIFO refused here: rows with a real-time priority were left out)")
 
     pp = pingpong(same, same, n_pp)
     cost = plant_cost_us(2000 if quick else 20000)

@@ -29,6 +29,10 @@ def _with_config(p: argparse.ArgumentParser) -> None:
 
 def cmd_check(args: argparse.Namespace) -> int:
     cfg = _load(args)
+    if args.print:
+        import tomli_w
+        print(tomli_w.dumps(dict(cfg.resolved)), end="")
+        return int(Exit.OK)
     print(f"{args.config}: ok ({cfg.run.ticks} ticks at {cfg.run.control_rate_hz} Hz, "
           f"{cfg.substeps} plant sub-steps per tick, config hash {cfg.hash})")
     return int(Exit.OK)
@@ -139,6 +143,8 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("check", help="validate a config and exit (0 ok, 2 with the problem named)")
     _with_config(p)
+    p.add_argument("--print", action="store_true",
+                   help="print the resolved configuration: every key, with the defaults filled in")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("compare", help="largest and RMS difference of two runs, signal by signal")

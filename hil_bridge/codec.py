@@ -70,18 +70,21 @@ class Codec:
             if msg.get("schema", SCHEMA_VERSION) != SCHEMA_VERSION:
                 raise FrameError("schema", f"schema {msg.get('schema')!r}")
             return msg
-        if not isinstance(msg, list) or len(msg) != 6:
+        if type(msg) is not list or len(msg) != 6:
             raise FrameError("undecodable", "not a frame")
         schema, tick, due, send_ns, echo_ns, payload = msg
         if schema != SCHEMA_VERSION:
             raise FrameError("schema", f"schema {schema!r}, expected {SCHEMA_VERSION}")
-        if not all(type(v) is int for v in (tick, due, send_ns, echo_ns)) or tick < 0:
+        if not (type(tick) is int and type(due) is int and type(send_ns) is int
+                and type(echo_ns) is int and tick >= 0):
             raise FrameError("undecodable", "header fields are not integers")
-        if not isinstance(payload, bytes) or len(payload) != self._struct.size:
+        if type(payload) is not bytes or len(payload) != self._struct.size:
             size = len(payload) if isinstance(payload, bytes) else type(payload).__name__
             raise FrameError("length", f"{size} bytes, expected {self._struct.size}")
         values = self._struct.unpack(payload)
-        if not all(map(math.isfinite, values)):
+        # A sum is finite only if every term is (NaN and Inf propagate); the exact test runs only
+        # when the sum is not, so that values near the float64 limit are not refused.
+        if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):
             raise FrameError("non_finite", "NaN or Inf in values")
         return Frame(tick, due, send_ns, echo_ns, values)
 

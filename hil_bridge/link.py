@@ -135,10 +135,10 @@ class Link:
     # -- sending ---------------------------------------------------------------------------
     def _send(self, payload: bytes) -> None:
         try:
-            if self.peer is None:
-                self.sock.send(payload)
-            else:
-                self.sock.send_multipart((self.peer, payload))
+            # Plain send/recv with SNDMORE: pyzmq's *_multipart helpers cost ~4 us more per message.
+            if self.peer is not None:
+                self.sock.send(self.peer, zmq.SNDMORE)
+            self.sock.send(payload)
         except zmq.ZMQError as exc:
             raise PeerLost(f"the {self.peer_role} is gone: its connection closed ({exc.strerror})") from None
         self.last_tx_ns = time.monotonic_ns()
@@ -163,21 +163,23 @@ class Link:
         Without a deadline this blocks for at most one heartbeat period; with one it waits on the
         socket's file descriptor with microsecond resolution (for realtime mode).
         """
-        if deadline_ns is None:
-            try:
-                parts = self.sock.recv_multipart(copy=True)
-            except zmq.Again:
-                return None
-        else:
-            while not (int(self.sock.getsockopt(zmq.EVENTS)) & zmq.POLLIN):
+        sock = self.sock
+        if deadline_ns is not None:
+            while not (int(sock.getsockopt(zmq.EVENTS)) & zmq.POLLIN):
                 remaining = (deadline_ns - time.monotonic_ns()) / NS_PER_S
                 if remaining <= 0:
                     return None
                 select.select([self._fd], [], [], min(remaining, self.cfg.heartbeat_s))
-            parts = self.sock.recv_multipart(copy=True)
-        if self.role == "plant":
-            return (parts[0], parts[-1]) if len(parts) >= 2 else (b"", b"")
-        return b"", parts[-1]
+        try:
+            first = sock.recv()
+        except zmq.Again:
+            return None
+        ident, parts = (first, []) if self.role == "plant" else (b"", [first])
+        while sock.rcvmore:
+            parts.append(sock.recv())
+        if len(parts) != 1:  # our peers send one part; anything else is someone else's protocol
+            return ident, b""
+        return ident, parts[0]
 
     def receive(self, deadline_ns: int | None = None) -> Frame | dict[str, Any] | None:
         """The next usable message from the peer, or None if the wait slice ended first."""

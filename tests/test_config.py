@@ -149,6 +149,14 @@ def test_hil_run_with_a_bad_config_starts_nothing(tmp_path: Path) -> None:
     assert not out.exists()
 
 
+def test_hil_check_print_lists_every_key_with_its_default() -> None:
+    r = hil("check", str(QUAD), "--print")
+    assert r.returncode == 0, r.stderr
+    printed = tomllib.loads(r.stdout)
+    assert printed == config.load(QUAD).resolved
+    assert printed["plant"]["params"]["inertia_z_kg_m2"] == 7.6566e-3  # a default the file does not set
+
+
 def test_hil_check_accepts_the_default() -> None:
     r = hil("check", str(QUAD))
     assert r.returncode == 0, r.stderr

@@ -166,12 +166,13 @@ def test_malformed_frames_are_counted_and_dropped(tmp_path: Path, procs: Process
     ]
     for g in garbage:
         hostile.send(g)
+    hostile.send_multipart([b"two", b"parts"])                                  # undecodable
     launcher.communicate(timeout=60)
     hostile.close(linger=0)
     ctx.term()
     assert launcher.returncode == 0
     frames = summary(run)["link"]["frames"]["plant"]
-    assert frames == {"undecodable": 1, "length": 1, "schema": 1, "non_finite": 2, "foreign": 1}
+    assert frames == {"undecodable": 2, "length": 1, "schema": 1, "non_finite": 2, "foreign": 1}
     offline = tmp_path / "offline"
     assert hil("sim", str(QUAD), "--out", str(offline), "--set", "run.duration_s=30.0").returncode == 0
     assert hil("compare", str(offline), str(run), "--exact").returncode == 0  # nothing got through
