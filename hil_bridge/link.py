@@ -174,12 +174,15 @@ class Link:
             first = sock.recv()
         except zmq.Again:
             return None
-        ident, parts = (first, []) if self.role == "plant" else (b"", [first])
-        while sock.rcvmore:
-            parts.append(sock.recv())
-        if len(parts) != 1:  # our peers send one part; anything else is someone else's protocol
+        if self.role == "plant":  # a ROUTER delivers the sender's identity, then its parts
+            ident, payload = first, sock.recv()
+        else:
+            ident, payload = b"", first
+        if sock.rcvmore:  # our peers send one part; anything else is someone else's protocol
+            while sock.rcvmore:
+                sock.recv()
             return ident, b""
-        return ident, parts[0]
+        return ident, payload
 
     def receive(self, deadline_ns: int | None = None) -> Frame | dict[str, Any] | None:
         """The next usable message from the peer, or None if the wait slice ended first."""
