@@ -84,10 +84,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
         print(f"hil sim: --out: {exc}", file=sys.stderr)
         return int(Exit.CONFIG)
     write_config(cfg, run_dir)
-    simulate(cfg, run_dir)
+    outcome = simulate(cfg, run_dir)
     print(format_summary(summarize(run_dir, "offline", cfg.run.control_rate_hz, cfg.run.name, cfg.hash)))
     print(f"run folder: {run_dir}")
-    return int(Exit.OK)
+    if outcome.code:
+        print(f"hil sim: {outcome.reason}", file=sys.stderr)
+    return outcome.code
 
 
 def cmd_compare(args: argparse.Namespace) -> int:

@@ -17,4 +17,6 @@ class Exit(IntEnum):
     """The two ends disagree (schema, signal tables, configuration)."""
     ENDPOINT = 5
     """The endpoint could not be bound or connected (e.g. already in use)."""
+    DIVERGED = 6
+    """The plant's state or the law's command stopped being finite (an unstable loop)."""
     INTERRUPTED = 130

@@ -146,7 +146,7 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     if interrupted:
         code, reason = int(Exit.INTERRUPTED), f"interrupted by {interrupted[0]}"
     elif first_failure is not None:
-        role, rc = first_failure
+        role, rc = cause({r: p.returncode for r, p in procs.items()}, first_failure)
         why = nodes[role] if rc > 0 and nodes[role] else _describe_exit(rc)
         others = "".join(f"; {r}: {n}" for r, n in nodes.items() if r != role and n)
         code = rc if rc > 0 else int(Exit.FAILED)
@@ -160,6 +160,16 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     if code != 0:
         print(f"hil run: {reason}\n  records kept in {run_dir}", file=sys.stderr)
     return code
+
+
+def cause(codes: dict[str, int | None], first: tuple[str, int]) -> tuple[str, int]:
+    """The node whose failure ended the run: one killed by a signal, else one that failed for a
+    reason of its own (not merely because its peer stopped), else the first to fail."""
+    for wanted in (lambda c: c < 0, lambda c: c not in (0, int(Exit.PEER_LOST))):
+        for role, code in codes.items():
+            if code is not None and wanted(code):
+                return role, code
+    return first
 
 
 def _node_reason(run_dir: Path, role: str) -> str | None:

@@ -8,6 +8,7 @@ the cores: configure -> handshake -> loop(receive, step, send, record) -> termin
 from __future__ import annotations
 
 import json
+import math
 import signal
 import time
 from collections.abc import Callable, Sequence
@@ -25,6 +26,13 @@ from hil_bridge.exits import Exit
 from hil_bridge.link import Interrupted, Link, LinkError
 from hil_bridge.records import EventLog, Recorder
 from hil_bridge.signals import SignalTable
+
+
+class Diverged(Exception):
+    """The plant's state or the law's command is no longer finite: the loop went unstable."""
+
+    exit_code = int(Exit.DIVERGED)
+
 
 PLANT_TIMING = ("lateness_ns", "rtt_ns", "missed")
 CONTROLLER_TIMING = ("compute_ns",)
@@ -45,6 +53,18 @@ class PlantCore:
         self.columns = (_CLOCK + SignalTable.of(("lateness_ns", "ns"), ("rtt_ns", "ns"), ("missed", "1"))
                         + m.state + m.inputs + m.extras)
         self.groups = {"groups": {"state": m.state.names, "inputs": m.inputs.names, "extras": m.extras.names}}
+
+    def advance(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
+        """The model's step, refusing a state that is no longer finite."""
+        try:
+            nxt: list[float] = self.model.advance(x, u, tick)
+            problem = None if math.isfinite(sum(nxt)) else "its state is no longer finite"
+        except (ArithmeticError, ValueError) as exc:  # math.cos(inf), overflow in x**2, ...
+            problem = str(exc)
+        if problem is not None:
+            t = tick / self.cfg.run.control_rate_hz
+            raise Diverged(f"the plant diverged at tick {tick} (t = {t:g} s): {problem}")
+        return nxt
 
     def row(self, tick: int, x: Sequence[float], u: Sequence[float],
             lateness_ns: int = 0, rtt_ns: int = 0, missed: int = 0) -> list[float]:
@@ -67,7 +87,13 @@ class ControllerCore:
         """(tick, measurement) -> (command, record row without compute time)."""
         t = tick / self.cfg.run.control_rate_hz
         ref = self.law.reference(t)
-        self.state, u = self.law.step(self.state, y, ref, t)
+        try:
+            self.state, u = self.law.step(self.state, y, ref, t)
+            finite = math.isfinite(sum(u))
+        except (ArithmeticError, ValueError) as exc:
+            raise Diverged(f"the control law failed at tick {tick} (t = {t:g} s): {exc}") from None
+        if not finite:
+            raise Diverged(f"the control law's command is not finite at tick {tick} (t = {t:g} s)")
         return u, [tick, t, 0, *y, *ref, *u]
 
 
@@ -113,8 +139,10 @@ def simulate(cfg: Config, out_dir: Path) -> Outcome:
             u, crow = ctrl.step(k, model.measure(x, k))
             crec.write(crow)
             prec.write(plant.row(k, x, u))
-            x = model.advance(x, u, k)
+            x = plant.advance(x, u, k)
             out.ticks = k + 1
+    except Diverged as exc:
+        out.code, out.reason = exc.exit_code, str(exc)
     finally:
         out.wall_s = time.perf_counter() - start
         prec.close()
@@ -171,7 +199,7 @@ def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
         link.handshake(cfg.resolved_shared, cfg.hash)
         events.emit("handshake", peer=link.peer_role)
         loop(link, out, stop)
-    except LinkError as exc:
+    except (LinkError, Diverged) as exc:
         out.code, out.reason = exc.exit_code, str(exc)
         if isinstance(exc, Interrupted) and stop.signal:
             out.reason = f"interrupted by {stop.signal}"
@@ -226,7 +254,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                     if realtime and lateness > NS_PER_S // rate:
                         missed = 1
                 rec.write(core.row(k, x, u, lateness, rtt, missed))
-                x = model.advance(x, u, k)
+                x = core.advance(x, u, k)
                 state["x"], state["tick"] = x, k + 1
                 out.ticks = k + 1
         finally:

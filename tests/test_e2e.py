@@ -269,3 +269,22 @@ def test_other_placements_give_the_same_numbers(tmp_path: Path, placement: str) 
     r = hil("run", str(QUAD), "--out", str(b), *SHORT, "--set", f"run.placement={placement!r}")
     assert r.returncode == 0, r.stderr
     assert hil("compare", str(a), str(b), "--exact").returncode == 0
+
+
+def test_a_diverging_flight_ends_the_run_cleanly(tmp_path: Path) -> None:
+    """A motor lag of 0.15 s destabilises the attitude loops (tuned for 0.02 s): the state blows
+    up. Offline and over the link alike, the run stops with exit 6 and a reason, record kept."""
+    lag = ("--set", "plant.params.motor_tau_s=0.15", "--set", "run.duration_s=20.0")
+    offline, run = tmp_path / "offline", tmp_path / "run"
+    r = hil("sim", str(QUAD), "--out", str(offline), *lag)
+    assert r.returncode == 6 and "the plant diverged at tick" in r.stderr
+    r = hil("run", str(QUAD), "--out", str(run), *lag)
+    assert r.returncode == 6, r.stderr
+    assert "the plant process failed (exit 6): the plant diverged at tick" in r.stderr
+    node = json.loads((run / "plant.node.json").read_text())
+    plant = load_record(run / "plant")
+    # Rows: the completed ticks, the tick whose step diverged, then the safe-state row.
+    assert len(plant) == node["ticks"] + 2 and plant["U1"][-1] == 0.0
+    assert plant["tick"][-1] == plant["tick"][-2] == node["ticks"]
+    assert np.isfinite(plant.data).all()
+    assert node["ticks"] == json.loads((offline / "offline.node.json").read_text())["ticks"]
