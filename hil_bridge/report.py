@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import tomllib
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 import matplotlib.figure
@@ -14,7 +16,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from hil_bridge.records import Record, load_record
-from hil_bridge.summary import format_summary
+from hil_bridge.summary import format_summary, summarize
 
 
 def _save(fig: matplotlib.figure.Figure, path: Path) -> Path:
@@ -22,12 +24,6 @@ def _save(fig: matplotlib.figure.Figure, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
-
-
-def _rows(run: Path) -> int:
-    """Completed ticks (records may end with one safe-state row after a fault)."""
-    s = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
-    return int(s.get("ticks", 0)) or -1
 
 
 def plot_path(plant: Record, ctrl: Record, n: int, path: Path) -> Path | None:
@@ -92,13 +88,27 @@ def plot_timing(plant: Record, n: int, path: Path) -> Path | None:
     return _save(fig, path)
 
 
+def resummarize(run: Path) -> dict[str, Any]:
+    """Recompute ``summary.json`` from the records and the run's ``config.toml``.
+
+    So a folder assembled from two machines (each node's record copied in) gets one summary.
+    """
+    cfg = tomllib.loads((run / "config.toml").read_text())
+    offline = (run / "offline.node.json").exists()
+    return summarize(run, "offline" if offline else cfg["run"]["mode"], cfg["run"]["control_rate_hz"],
+                     cfg["run"]["name"])
+
+
 def report(run: Path) -> Iterator[str]:
     """Yield the summary text, then the path of each plot written into ``run``."""
-    if (run / "summary.json").exists():
-        yield format_summary(json.loads((run / "summary.json").read_text()))
+    previous = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+    summary = resummarize(run)
+    if "exit" in previous:  # the supervisor's verdict knows more than the node files
+        summary["exit"] = previous["exit"]
+        (run / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    yield format_summary(summary)
     plant, ctrl = load_record(run / "plant"), load_record(run / "controller")
-    n = _rows(run)
-    n = len(plant) if n < 0 else n
+    n = min(int(summary["ticks"]), len(plant), len(ctrl))
     for made in (plot_path(plant, ctrl, n, run / "path3d.png"),
                  plot_errors(plant, ctrl, n, run / "errors.png"),
                  plot_commands(plant, n, run / "commands.png"),

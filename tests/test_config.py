@@ -161,3 +161,22 @@ def test_hil_check_accepts_the_default() -> None:
     r = hil("check", str(QUAD))
     assert r.returncode == 0, r.stderr
     assert "20000 ticks" in r.stdout
+
+
+def _leaves(tree: dict, prefix: str = "") -> list[str]:  # type: ignore[type-arg]
+    out = []
+    for k, v in tree.items():
+        out += _leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else [f"{prefix}{k}"]
+    return out
+
+
+@pytest.mark.parametrize("kind", ["helix", "step", "vtol"])
+def test_every_key_is_documented_in_the_readme(kind: str) -> None:
+    """Each key the loader accepts appears in the README's reference, and each one it documents
+    for these sections is accepted (a misspelled or forgotten key fails here)."""
+    readme = (QUAD.parent.parent / "README.md").read_text()
+    cfg = config.load(QUAD, [f'controller.trajectory={{kind = "{kind}"}}'])  # the whole table replaced
+    assert cfg.resolved["controller"]["trajectory"]["kind"] == kind
+    for key in _leaves(dict(cfg.resolved)):
+        leaf = key.rsplit(".", 1)[-1]
+        assert any(f"`{name}`" in readme for name in (leaf, key, f"*.{leaf}")), f"{key} is not documented"

@@ -213,6 +213,11 @@ def test_two_nodes_over_tcp_loopback(tmp_path: Path, procs: Processes) -> None:
     for p in (plant, ctrl):
         p.communicate(timeout=60)
         assert p.returncode == 0
+    r = hil("report", str(run))  # one summary from both nodes' files
+    assert r.returncode == 0, r.stderr
+    s = summary(run)
+    assert s["ticks"] == 2000 and set(s["metrics"]) == {"x", "y", "z", "psi"}
+    assert s["link"]["rtt"]["n"] == 2000 and s["link"]["transport"]["n"] == 2000
     offline = tmp_path / "offline"
     assert hil("sim", str(QUAD), "--out", str(offline), *SHORT).returncode == 0
     assert hil("compare", str(offline), str(run), "--exact").returncode == 0
