@@ -56,7 +56,7 @@ class PidCascadeParams:
 
     x: PidGains = PidGains(kp=2.25, ki=0.1, kd=2.7, integral_limit=0.5)
     y: PidGains = PidGains(kp=2.25, ki=0.1, kd=2.7, integral_limit=0.5)
-    z: PidGains = PidGains(kp=4.0, ki=0.5, kd=4.0, integral_limit=1.0)
+    z: PidGains = PidGains(kp=4.0, ki=0.5, kd=4.0, integral_limit=2.0)  # covers a 20 % weight error
     phi: PidGains = PidGains(kp=225.0, ki=0.0, kd=24.0)
     theta: PidGains = PidGains(kp=225.0, ki=0.0, kd=24.0)
     psi: PidGains = PidGains(kp=36.0, ki=0.0, kd=12.0)

@@ -67,7 +67,8 @@ class PlantCore:
         return nxt
 
     def row(self, tick: int, x: Sequence[float], u: Sequence[float],
-            lateness_ns: int = 0, rtt_ns: int = 0, missed: int = 0) -> list[float]:
+            lateness_ns: int = 0, rtt_ns: int = -1, missed: int = 0) -> list[float]:
+        """A record row; ``rtt_ns`` -1 means no round trip was measured (offline, safe-state row)."""
         return [tick, tick / self.cfg.run.control_rate_hz, lateness_ns, rtt_ns, missed,
                 *x, *u, *self.model.extras_row(x, u)]
 
@@ -138,7 +139,7 @@ def simulate(cfg: Config, out_dir: Path) -> Outcome:
         for k in range(cfg.run.ticks):
             u, crow = ctrl.step(k, model.measure(x, k))
             crec.write(crow)
-            prec.write(plant.row(k, x, u))
+            prec.write(plant.row(k, x, u, rtt_ns=-1))  # -1: no link, nothing measured
             x = plant.advance(x, u, k)
             out.ticks = k + 1
     except Diverged as exc:

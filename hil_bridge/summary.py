@@ -50,7 +50,7 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
                                                         tr[:, truth.columns.index(axis)])
         for col in ctrl.groups.get("outputs", ()):
             out["commands"][col] = metrics.effort(t, c[:, ctrl.columns.index(col)])
-    if plant is not None and ticks > 0:
+    if plant is not None and ticks > 0 and mode != "offline":
         p = plant.data[:min(ticks, len(plant))]
         rtt = p[:, plant.columns.index("rtt_ns")]
         late = p[:, plant.columns.index("lateness_ns")]
@@ -63,7 +63,8 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
             compute = ctrl.data[:len(p), ctrl.columns.index("compute_ns")]
             link["transport"] = metrics.percentiles_us(np.where(rtt >= 0, rtt - compute, -1.0))
         out["link"] = link
-    out["link"]["frames"] = {r: n.get("frames", {}) for r, n in nodes.items() if r != "offline"}
+    if mode != "offline":
+        out["link"]["frames"] = {r: n.get("frames", {}) for r, n in nodes.items()}
     failed = {r: n for r, n in nodes.items() if n["exit_code"] != 0}
     first = next(iter(failed.items()), None)
     out["exit"] = {
@@ -90,6 +91,12 @@ def format_summary(s: dict[str, Any]) -> str:
         for axis, m in s["metrics"].items():
             lines.append(f"  {axis:<8}{_fmt(m['max_abs_error']):>9}  {_fmt(m['rms_error']):>9}  "
                          f"{_fmt(m['iae']):>9}  {_fmt(m['itae']):>9}  {_fmt(m['steady_state_error']):>9}")
+    steps = {a: m for a, m in s["metrics"].items() if m.get("overshoot_pct") is not None}
+    if steps:
+        lines.append("step        rise (s)   settle (s)  overshoot")
+        for axis, m in steps.items():
+            lines.append(f"  {axis:<8}{_fmt(m['rise_time_s']):>9}  {_fmt(m['settling_time_s']):>10}  "
+                         f"{_fmt(m['overshoot_pct'], ' %'):>9}")
     link = s.get("link", {})
     if "rtt" in link:
         r = link["rtt"]
