@@ -108,6 +108,9 @@ class Link:
         self.rx, self.tx = Codec(len(rx)), Codec(len(tx))
         self.counters: Counter[str] = Counter()
         self.peer: bytes | None = None
+        """The plant's ROUTER: the identity of the controller it shook hands with."""
+        self.joined = False
+        """True once the handshake is done (from then on, heartbeats when idle)."""
         self.peer_info: dict[str, Any] = {}
         self.ctx = zmq.Context()
         self.sock = self.ctx.socket(zmq.ROUTER if role == "plant" else zmq.DEALER)
@@ -208,7 +211,7 @@ class Link:
         now = time.monotonic_ns()
         if now - self.last_rx_ns > self.cfg.timeout_s * NS_PER_S:
             raise PeerLost(f"no message from the {self.peer_role} for {self.cfg.timeout_s:g} s")
-        if self.peer is not None and now - self.last_tx_ns > self.cfg.heartbeat_s * NS_PER_S:
+        if self.joined and now - self.last_tx_ns > self.cfg.heartbeat_s * NS_PER_S:
             self.send_control("heartbeat")
 
     def _control(self, msg: Mapping[str, Any]) -> None:
@@ -292,6 +295,7 @@ class Link:
                     raise HandshakeError(problem)
                 self.send_control("welcome", **mine)
                 self.peer_info = msg
+                self.joined = True
                 self.last_rx_ns = time.monotonic_ns()
                 return
             if self.role == "controller" and kind == "reject":
@@ -302,6 +306,7 @@ class Link:
                     self.send_control("bye", reason=f"handshake: {problem}")
                     raise HandshakeError(problem)
                 self.peer_info = msg
+                self.joined = True
                 self.last_rx_ns = time.monotonic_ns()
                 return
             if kind == "bye":

@@ -1,0 +1,98 @@
+"""The link's own behaviour, with two real Link ends over a loopback ipc socket."""
+
+from __future__ import annotations
+
+import threading
+import uuid
+from typing import Any
+
+import pytest
+
+from conftest import QUAD
+from hil_bridge import config
+from hil_bridge.link import HandshakeError, Link, PeerLost
+from hil_bridge.signals import SignalTable
+
+Y = SignalTable.of(("a", "m"), ("b", "m/s"))
+U = SignalTable.of(("f", "N"))
+
+
+def pair(timeout_s: float = 0.6, **shared: Any) -> tuple[Link, Link]:
+    """A plant end and a controller end, shaken hands (the plant's side in a thread)."""
+    cfg = config.load(QUAD, [f"link.timeout_s={timeout_s}", "link.heartbeat_s=0.1",
+                             "link.connect_timeout_s=5.0"]).link
+    endpoint = f"ipc:///tmp/hil-test-{uuid.uuid4().hex[:12]}.sock"
+    plant = Link("plant", endpoint, cfg, rx=U, tx=Y)
+    ctrl = Link("controller", endpoint, cfg, rx=Y, tx=U)
+    errors: list[Exception] = []
+
+    def plant_side() -> None:
+        try:
+            plant.handshake(shared.get("plant_config", {"k": 1}), "h1")
+        except Exception as exc:
+            errors.append(exc)
+
+    t = threading.Thread(target=plant_side)
+    t.start()
+    try:
+        try:
+            ctrl.handshake(shared.get("controller_config", {"k": 1}), shared.get("controller_hash", "h1"))
+        finally:
+            t.join(timeout=10)
+        if errors:
+            raise errors[0]
+    except BaseException:
+        plant.close(linger_ms=0)
+        ctrl.close(linger_ms=0)
+        raise
+    return plant, ctrl
+
+
+def test_frames_pass_both_ways_in_order() -> None:
+    plant, ctrl = pair()
+    try:
+        for k in range(50):
+            plant.send(k, 10 * k, [k * 1.0, -k * 0.5])
+            frame = ctrl.wait_data(k)
+            assert frame is not None and frame.values == (k * 1.0, -k * 0.5) and frame.due == 10 * k
+            ctrl.send(k, frame.due, [k * 2.0], echo_ns=frame.send_ns)
+            back = plant.wait_data(k)
+            assert back is not None and back.values == (k * 2.0,)
+    finally:
+        plant.close()
+        ctrl.close()
+
+
+def test_an_idle_controller_sends_heartbeats_then_declares_the_plant_lost() -> None:
+    plant, ctrl = pair(timeout_s=0.6)
+    heartbeats = 0
+    try:
+        with pytest.raises(PeerLost, match="no message from the plant for 0.6 s"):
+            # The plant stays silent; the controller waits for tick 0 and heartbeats meanwhile.
+            done = threading.Event()
+
+            def count() -> None:
+                nonlocal heartbeats
+                while not done.is_set():
+                    msg = plant.receive()
+                    if isinstance(msg, dict) and msg["type"] == "heartbeat":
+                        heartbeats += 1
+
+            counter = threading.Thread(target=count)
+            counter.start()
+            try:
+                ctrl.wait_data(0)
+            finally:
+                done.set()
+                counter.join(timeout=5)
+    finally:
+        plant.close()
+        ctrl.close()
+    # 0.6 s of silence at one heartbeat per 0.1 s: about five, at least three allowing for slack.
+    assert heartbeats >= 3
+
+
+def test_a_mismatched_config_is_named_at_both_ends() -> None:
+    with pytest.raises(HandshakeError, match=r"run\.seed is 2 here but 1 at the peer|refused"):
+        pair(plant_config={"run": {"seed": 1}}, controller_config={"run": {"seed": 2}},
+             controller_hash="other")
