@@ -6,8 +6,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from conftest import CONFIGS, QUAD, hil
 
+from conftest import CONFIGS, QUAD, hil
 from hil_bridge import config
 from hil_bridge.config import ConfigError
 

@@ -19,8 +19,8 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from conftest import QUAD, Processes, events, hil, node_pid, record_rows, wait_for
 
+from conftest import QUAD, Processes, events, hil, node_pid, record_rows, wait_for
 from hil_bridge.codec import Codec
 from hil_bridge.constants import SCHEMA_VERSION
 from hil_bridge.records import load_record

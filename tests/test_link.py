@@ -67,7 +67,7 @@ def test_an_idle_controller_sends_heartbeats_then_declares_the_plant_lost() -> N
     plant, ctrl = pair(timeout_s=0.6)
     heartbeats = 0
     try:
-        with pytest.raises(PeerLost, match="no message from the plant for 0.6 s"):
+        with pytest.raises(PeerLost, match=r"no message from the plant for 0\.6 s"):
             # The plant stays silent; the controller waits for tick 0 and heartbeats meanwhile.
             done = threading.Event()
 
