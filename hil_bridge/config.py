@@ -195,8 +195,7 @@ def _check(value: Any, meta: Mapping[str, Any], key: str, src: str) -> None:
             raise ConfigError(src, key, f"expected a value <= {meta['max']}, got {v!r}")
 
 
-def build(cls: type, table: Mapping[str, Any], prefix: str, src: str,
-          skip: Iterable[str] = (), base: Any = None) -> Any:
+def build(cls: type, table: Mapping[str, Any], prefix: str, src: str, base: Any = None) -> Any:
     """An instance of dataclass ``cls`` from ``table``; unknown keys and bad values refused.
 
     Keys the table leaves out keep their value in ``base`` (the field's default instance for a
@@ -204,9 +203,8 @@ def build(cls: type, table: Mapping[str, Any], prefix: str, src: str,
     """
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name not in ("parts",)}
     hints = typing.get_type_hints(cls)
-    skip = set(skip)
     for key in table:
-        if key not in fields and key not in skip:
+        if key not in fields:
             allowed = ", ".join(sorted(fields)) or "no keys"
             raise ConfigError(src, f"{prefix}.{key}", f"unknown key (expected one of: {allowed})")
     kwargs: dict[str, Any] = {}

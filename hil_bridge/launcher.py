@@ -138,8 +138,9 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        if os.path.exists(endpoint[len("ipc://"):]) and endpoint.startswith("ipc://"):
-            os.unlink(endpoint[len("ipc://"):])
+        private = endpoint[len("ipc://"):] if cfg.link.endpoint == "auto" else ""
+        if private and os.path.exists(private):
+            os.unlink(private)
 
     code, reason = int(Exit.OK), "completed"
     nodes = {r: _node_reason(run_dir, r) for r in procs}
