@@ -98,25 +98,28 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     events = EventLog(run_dir / "events.jsonl", "launcher")
     events.emit("launch", endpoint=endpoint, placement=cpus, mode=cfg.run.mode)
     procs: dict[str, subprocess.Popen[bytes]] = {}
-    for role in ("plant", "controller"):
-        cmd = [sys.executable, "-m", "hil_bridge.cli", role, str(config_path), "--out", str(run_dir),
-               "--endpoint", endpoint, "--cpu", str(cpus[role]), "--quiet"]
-        with open(run_dir / f"{role}.log", "wb") as log:
-            procs[role] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                           stdin=subprocess.DEVNULL, start_new_session=True)
-
-    interrupted: list[str] = []
+    interrupted: list[tuple[str, float]] = []
 
     def forward(signum: int, frame: FrameType | None) -> None:
-        interrupted.append(signal.Signals(signum).name)
+        interrupted.append((signal.Signals(signum).name, time.monotonic()))
         for p in procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
 
+    # Handlers first, so a Ctrl-C during start-up reaches the children too.
     old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     first_failure: tuple[str, int] | None = None
     failed_at = 0.0
+    escalated: set[tuple[str, bool]] = set()
     try:
+        for role in ("plant", "controller"):
+            if interrupted:
+                break
+            cmd = [sys.executable, "-m", "hil_bridge.cli", role, str(config_path), "--out", str(run_dir),
+                   "--endpoint", endpoint, "--cpu", str(cpus[role]), "--quiet"]
+            with open(run_dir / f"{role}.log", "wb") as log:
+                procs[role] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                               stdin=subprocess.DEVNULL, start_new_session=True)
         while any(p.poll() is None for p in procs.values()):
             time.sleep(0.02)
             for role, p in procs.items():
@@ -128,13 +131,19 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
                         for other in procs.values():
                             if other.poll() is None:
                                 other.send_signal(signal.SIGINT)
-            waited = time.monotonic() - failed_at
-            if first_failure and waited > cfg.link.timeout_s + GRACE_S:
+            # Bounded: a node that does not stop by itself after its peer failed, or after an
+            # interrupt, gets SIGTERM, then SIGKILL.
+            waited = time.monotonic() - (interrupted[0][1] if interrupted else failed_at)
+            patience = GRACE_S if interrupted else cfg.link.timeout_s + GRACE_S
+            if (first_failure or interrupted) and waited > patience:
                 for role, p in procs.items():
                     if p.poll() is None:
-                        events.emit("child_stopped", role=role, why="did not stop after its peer failed")
-                        p.send_signal(signal.SIGTERM if waited < cfg.link.timeout_s + 2 * GRACE_S
-                                      else signal.SIGKILL)
+                        hard = waited > patience + GRACE_S
+                        if (role, hard) not in escalated:
+                            escalated.add((role, hard))
+                            events.emit("child_stopped", role=role, signal="SIGKILL" if hard else "SIGTERM",
+                                        why="it did not stop by itself")
+                        p.send_signal(signal.SIGKILL if hard else signal.SIGTERM)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -145,7 +154,7 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     code, reason = int(Exit.OK), "completed"
     nodes = {r: _node_reason(run_dir, r) for r in procs}
     if interrupted:
-        code, reason = int(Exit.INTERRUPTED), f"interrupted by {interrupted[0]}"
+        code, reason = int(Exit.INTERRUPTED), f"interrupted by {interrupted[0][0]}"
     elif first_failure is not None:
         role, rc = cause({r: p.returncode for r, p in procs.items()}, first_failure)
         why = nodes[role] if rc > 0 and nodes[role] else _describe_exit(rc)
