@@ -21,6 +21,9 @@ from pathlib import Path
 from typing import Any
 
 from hil_bridge import registry
+from hil_bridge.chains import BoardProfile, CommandSpec, MeasureSpec, load_profile
+from hil_bridge.converters import ConverterSpec, PwmSpec
+from hil_bridge.impair import ImpairmentSpec
 
 MODES = ("lockstep", "realtime")
 
@@ -62,6 +65,18 @@ class LinkSection:
     connect_timeout_s: float = field(default=15.0, metadata={"min_exclusive": 0.0})
     """How long to wait for the peer at start-up (the other machine may start later)."""
     heartbeat_s: float = field(default=0.2, metadata={"min_exclusive": 0.0})
+    up: ImpairmentSpec = ImpairmentSpec()
+    """Impairments of the plant -> controller direction (measurements)."""
+    down: ImpairmentSpec = ImpairmentSpec()
+    """Impairments of the controller -> plant direction (commands)."""
+
+
+@dataclass(frozen=True)
+class BoardSection:
+    profile: str = "ideal"
+    """Converter figures and channel counts of both boards: ``ideal``, ``ds1104``, or a path."""
+    warn_channels: bool = True
+    """Warn when a config routes more signals through a converter than the board has channels."""
 
 
 @dataclass(frozen=True)
@@ -96,8 +111,8 @@ class ControllerSection(NodeSection):
 
 
 # Keys that belong to one node's machine and may differ between the two ends of a link.
-LOCAL_KEYS = frozenset({"link.endpoint", "plant.cpu", "plant.rt_priority", "controller.cpu",
-                        "controller.rt_priority", "run.out_dir", "run.placement"})
+LOCAL_KEYS = frozenset({"board.warn_channels", "link.endpoint", "plant.cpu", "plant.rt_priority",
+                        "controller.cpu", "controller.rt_priority", "run.out_dir", "run.placement"})
 
 
 @dataclass(frozen=True)
@@ -107,6 +122,13 @@ class Config:
     link: LinkSection
     plant: PlantSection
     controller: ControllerSection
+    board: BoardSection
+    profile: BoardProfile
+    measure: Mapping[str, MeasureSpec]
+    """The chain of each plant output, in the order of the plant's outputs."""
+    command: Mapping[str, CommandSpec]
+    """The chain of each plant input, in the order of the plant's inputs."""
+    warnings: tuple[str, ...]
     resolved: Mapping[str, Any]
     """The whole configuration with every default filled in, as plain TOML-able values."""
 
@@ -265,9 +287,10 @@ def _section(raw: Mapping[str, Any], name: str, src: str) -> dict[str, Any]:
 
 def from_dict(raw: Mapping[str, Any], src: str) -> Config:
     """A checked :class:`Config` from a parsed TOML document."""
+    sections = ("run", "link", "plant", "controller", "board", "measure", "command")
     for key in raw:
-        if key not in ("run", "link", "plant", "controller"):
-            raise ConfigError(src, key, "unknown section (expected run, link, plant, controller)")
+        if key not in sections:
+            raise ConfigError(src, key, f"unknown section (expected one of {', '.join(sections)})")
     if "run" not in raw:
         raise ConfigError(src, "run", "missing section: expected [run] with duration_s and control_rate_hz")
     run = build(RunSection, _section(raw, "run", src), "run", src)
@@ -301,11 +324,106 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         raise ConfigError(src, "run.duration_s", f"expected a whole number of control ticks "
                           f"(1/{run.control_rate_hz} s), got {run.duration_s} s = {ticks:g} ticks")
 
-    resolved = {"run": _plain(run), "link": _plain(link)}
+    for direction in ("up", "down"):
+        problem = getattr(link, direction).check()
+        if problem:
+            raise ConfigError(src, f"link.{direction}", f"expected a possible loss model: {problem}")
+    board = build(BoardSection, _section(raw, "board", src), "board", src)
+    try:
+        profile = load_profile(board.profile)
+    except FileNotFoundError as exc:
+        raise ConfigError(src, "board.profile", f"expected {exc}") from None
+    plant_cls = plant.cls
+    measure, measure_raw = _chains(raw, "measure", MeasureSpec, plant_cls.outputs.names, src)
+    command, command_raw = _chains(raw, "command", CommandSpec, plant_cls.inputs.names, src)
+    _check_converters(measure, command, profile, src)
+
+    resolved = {"run": _plain(run), "link": _plain(link), "board": _plain(board),
+                "measure": measure_raw, "command": command_raw}
     for name, section in nodes.items():
         flat = {k: v for k, v in _plain(section).items() if k != "parts"}
         resolved[name] = {**flat, **_plain(section.parts)}
-    return Config(src, run, link, plant, controller, resolved)
+    warnings = _channel_warnings(measure, command, profile) if board.warn_channels else ()
+    return Config(src, run, link, plant, controller, board, profile, measure, command, warnings, resolved)
+
+
+def _chains(raw: Mapping[str, Any], name: str, cls: type, signals: tuple[str, ...],
+            src: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Per-signal chain specs: the section's own keys are defaults, ``signals.NAME`` overrides."""
+    table = dict(_section(raw, name, src))
+    per_signal = table.pop("signals", {})
+    if not isinstance(per_signal, dict):
+        raise ConfigError(src, f"{name}.signals", f"expected a table of signal names, got {per_signal!r}")
+    defaults = build(cls, table, name, src)
+    specs = {}
+    for sig in per_signal:
+        if sig not in signals:
+            raise ConfigError(src, f"{name}.signals.{sig}",
+                              f"unknown signal (expected one of: {', '.join(signals)})")
+    for sig in signals:
+        sub = per_signal.get(sig, {})
+        if not isinstance(sub, dict):
+            raise ConfigError(src, f"{name}.signals.{sig}", f"expected a table, got {sub!r}")
+        specs[sig] = build(cls, sub, f"{name}.signals.{sig}", src, base=defaults) if sub else defaults
+    plain = {**_plain(defaults), "signals": {s: _plain(specs[s]) for s in per_signal}}
+    return specs, plain
+
+
+def _check_converters(measure: Mapping[str, MeasureSpec], command: Mapping[str, CommandSpec],
+                      profile: BoardProfile, src: str) -> None:
+    def converter(key: str, kind: str, name: str) -> None:
+        try:
+            profile.converter(kind, name)
+        except KeyError as exc:
+            raise ConfigError(src, key, f"expected {exc.args[0]}, got {name!r}") from None
+
+    for sig, m in measure.items():
+        converter(f"measure.signals.{sig}.dac", "dac", m.dac)
+        converter(f"measure.signals.{sig}.adc", "adc", m.adc)
+    for sig, c in command.items():
+        key = f"command.signals.{sig}"
+        if c.output == "dac":
+            converter(f"{key}.dac", "dac", c.dac)
+            converter(f"{key}.adc", "adc", c.adc)
+        if c.output in ("pwm", "esc") and c.unit_min >= c.unit_max:
+            raise ConfigError(src, f"{key}.unit_max",
+                              f"expected a value above unit_min ({c.unit_min}), got {c.unit_max}")
+        if c.output == "pwm":
+            if c.pwm not in profile.pwm:
+                units = ", ".join(profile.pwm) or f"(none: the {profile.name} profile has no PWM unit)"
+                raise ConfigError(src, f"{key}.pwm", f"expected one of {units}, got {c.pwm!r}")
+            clock = profile.pwm[c.pwm].clock_hz
+            if c.carrier_hz > clock / 2:
+                raise ConfigError(src, f"{key}.carrier_hz", f"expected at most half the PWM clock "
+                                  f"({clock / 2:g} Hz), got {c.carrier_hz:g}")
+
+
+def _channel_warnings(measure: Mapping[str, MeasureSpec], command: Mapping[str, CommandSpec],
+                      profile: BoardProfile) -> tuple[str, ...]:
+    """One sentence per converter that more signals use than the board has channels."""
+    use: dict[tuple[str, str, str], list[str]] = {}
+    for sig, m in measure.items():
+        use.setdefault(("plant", "dac", m.dac), []).append(sig)
+        use.setdefault(("controller", "adc", m.adc), []).append(sig)
+    for sig, c in command.items():
+        if c.output == "dac":
+            use.setdefault(("controller", "dac", c.dac), []).append(sig)
+            use.setdefault(("plant", "adc", c.adc), []).append(sig)
+        elif c.output == "pwm":
+            use.setdefault(("controller", "pwm", c.pwm), []).append(sig)
+    out = []
+    for (board, kind, name), sigs in use.items():
+        if name == "ideal":
+            continue
+        spec: ConverterSpec | PwmSpec | None = (
+            profile.adc.get(name) if kind == "adc" else profile.dac.get(name) if kind == "dac"
+            else profile.pwm.get(name))
+        channels = spec.channels if spec is not None else 0
+        if channels and len(sigs) > channels:
+            out.append(f"the {board} board's {kind} '{name}' has {channels} channels on a {profile.name}, "
+                       f"but {len(sigs)} signals use it ({', '.join(sigs)}); set board.warn_channels = false "
+                       "to idealise deliberately")
+    return tuple(out)
 
 
 def parse_override(text: str) -> tuple[str, Any]:

@@ -32,8 +32,12 @@ class PlantModel(Protocol):
 
     def initial_state(self) -> list[float]: ...
 
-    def advance(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
-        """Integrate one control tick (all its sub-steps) with ``u`` held."""
+    def advance(self, x: Sequence[float], u: Sequence[float], tick: int, first: int = 0,
+                count: int | None = None) -> list[float]:
+        """Integrate sub-steps ``first .. first + count - 1`` of ``tick`` (default: all) with ``u`` held.
+
+        The bridge splits a tick where a command changes (a delayed frame, a PWM edge).
+        """
         ...
 
     def measure(self, x: Sequence[float], tick: int) -> list[float]: ...

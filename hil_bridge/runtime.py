@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from hil_bridge.chains import CommandIn, CommandOut, MeasureIn, MeasureOut
 from hil_bridge.clock import PlacementError, apply_placement, wait_until
 from hil_bridge.config import Config
 from hil_bridge.constants import NS_PER_S
@@ -39,25 +40,55 @@ CONTROLLER_TIMING = ("compute_ns",)
 _CLOCK = SignalTable.of(("tick", "1"), ("t_s", "s"))
 
 
-def node_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
-    """Independent generators for the plant and the controller, derived from the run's seed."""
-    a, b = np.random.SeedSequence(seed).spawn(2)
-    return np.random.default_rng(a), np.random.default_rng(b)
+def node_rngs(seed: int) -> tuple[np.random.Generator, ...]:
+    """Independent generators derived from the run's seed: the plant model, the law, the plant
+    board's chain stages, the controller board's chain stages."""
+    return tuple(np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4))
+
+
+Timeline = list[tuple[int, list[float]]]
+"""[(first sub-step of the tick, input held from there)], starting at 0."""
 
 
 class PlantCore:
+    """The plant model with its board: measurements out through the DACs, commands in."""
+
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
-        self.model: Any = cfg.plant.cls(cfg.plant.parts, cfg.dt_s, cfg.substeps, node_rngs(cfg.run.seed)[0])
+        rngs = node_rngs(cfg.run.seed)
+        self.model: Any = cfg.plant.cls(cfg.plant.parts, cfg.dt_s, cfg.substeps, rngs[0])
         m = self.model
+        self.measure_out = MeasureOut([cfg.measure[n] for n in m.outputs.names], cfg.profile,
+                                      cfg.dt_s, rngs[2])
+        self.command_in = CommandIn([cfg.command[n] for n in m.inputs.names], cfg.profile, cfg.link.down,
+                                    cfg.substeps, cfg.plant.rate_hz, m.safe_input(), rngs[2])
         self.columns = (_CLOCK + SignalTable.of(("lateness_ns", "ns"), ("rtt_ns", "ns"), ("missed", "1"))
                         + m.state + m.inputs + m.extras)
         self.groups = {"groups": {"state": m.state.names, "inputs": m.inputs.names, "extras": m.extras.names}}
 
-    def advance(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
-        """The model's step, refusing a state that is no longer finite."""
+    def outbound(self, x: Sequence[float], tick: int) -> list[float]:
+        """What the plant board puts on the wire at ``tick``: measurements through its chain."""
+        wire: list[float] = self.measure_out(self.model.measure(x, tick))
+        return wire
+
+    def inbound(self, tick: int, wire: Sequence[float]) -> None:
+        """A command frame from the controller (for the link's impairment to deliver)."""
+        self.command_in.receive(tick, wire)
+
+    def timeline(self, tick: int) -> Timeline:
+        """The inputs the actuators get over ``tick``, with every change at its sub-step."""
+        return self.command_in.timeline(tick)
+
+    def advance(self, x: Sequence[float], timeline: Timeline, tick: int) -> list[float]:
+        """The model's step through the tick's timeline, refusing a state that is not finite."""
         try:
-            nxt: list[float] = self.model.advance(x, u, tick)
+            if len(timeline) == 1:
+                nxt: list[float] = self.model.advance(x, timeline[0][1], tick)
+            else:
+                nxt = list(x)
+                for n, (first, u) in enumerate(timeline):
+                    end = timeline[n + 1][0] if n + 1 < len(timeline) else self.cfg.substeps
+                    nxt = self.model.advance(nxt, u, tick, first, end - first)
             problem = None if math.isfinite(sum(nxt)) else "its state is no longer finite"
         except (ArithmeticError, ValueError) as exc:  # math.cos(inf), overflow in x**2, ...
             problem = str(exc)
@@ -65,6 +96,11 @@ class PlantCore:
             t = tick / self.cfg.run.control_rate_hz
             raise Diverged(f"the plant diverged at tick {tick} (t = {t:g} s): {problem}")
         return nxt
+
+    def chain_stats(self) -> dict[str, Any]:
+        return {"down": self.command_in.inbox.impairment.stats(), "down_missing": self.command_in.missing,
+                "plant_dac_saturations": sum(d.saturated for d in self.measure_out.dacs if d),
+                "plant_adc_saturations": self.command_in.saturations()}
 
     def row(self, tick: int, x: Sequence[float], u: Sequence[float],
             lateness_ns: int = 0, rtt_ns: int = -1, missed: int = 0) -> list[float]:
@@ -74,18 +110,25 @@ class PlantCore:
 
 
 class ControllerCore:
+    """The control law with its board: measurements in through the ADCs, commands out."""
+
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
-        self.law: Any = cfg.controller.cls(cfg.controller.parts, cfg.dt_s, node_rngs(cfg.run.seed)[1])
+        rngs = node_rngs(cfg.run.seed)
+        self.law: Any = cfg.controller.cls(cfg.controller.parts, cfg.dt_s, rngs[1])
         law = self.law
+        self.measure_in = MeasureIn([cfg.measure[n] for n in law.inputs.names], cfg.profile, cfg.link.up,
+                                    cfg.substeps, cfg.plant.rate_hz, rngs[3])
+        self.command_out = CommandOut([cfg.command[n] for n in law.outputs.names], cfg.profile)
         self.columns = (_CLOCK + SignalTable.of(("compute_ns", "ns"))
                         + law.inputs + law.references + law.outputs)
         self.groups = {"groups": {"inputs": law.inputs.names, "references": law.references.names,
                                   "outputs": law.outputs.names}}
         self.state = law.initial_state()
 
-    def step(self, tick: int, y: Sequence[float]) -> tuple[list[float], list[float]]:
-        """(tick, measurement) -> (command, record row without compute time)."""
+    def step(self, tick: int, wire: Sequence[float]) -> tuple[list[float], list[float]]:
+        """(tick, measurement frame) -> (command frame, record row without compute time)."""
+        y = self.measure_in(tick, wire)
         t = tick / self.cfg.run.control_rate_hz
         ref = self.law.reference(t)
         try:
@@ -95,7 +138,12 @@ class ControllerCore:
             raise Diverged(f"the control law failed at tick {tick} (t = {t:g} s): {exc}") from None
         if not finite:
             raise Diverged(f"the control law's command is not finite at tick {tick} (t = {t:g} s)")
-        return u, [tick, t, 0, *y, *ref, *u]
+        return self.command_out(u), [tick, t, 0, *y, *ref, *u]
+
+    def chain_stats(self) -> dict[str, Any]:
+        return {"up": self.measure_in.inbox.impairment.stats(), "up_missing": self.measure_in.missing,
+                "controller_adc_saturations": sum(a.saturated for a in self.measure_in.adcs if a),
+                "controller_output_saturations": self.command_out.saturations()}
 
 
 def check_cores(cfg: Config) -> None:
@@ -137,14 +185,17 @@ def simulate(cfg: Config, out_dir: Path) -> Outcome:
     start = time.perf_counter()
     try:
         for k in range(cfg.run.ticks):
-            u, crow = ctrl.step(k, model.measure(x, k))
+            wire_u, crow = ctrl.step(k, plant.outbound(x, k))
             crec.write(crow)
-            prec.write(plant.row(k, x, u, rtt_ns=-1))  # -1: no link, nothing measured
-            x = plant.advance(x, u, k)
+            plant.inbound(k, wire_u)
+            timeline = plant.timeline(k)
+            prec.write(plant.row(k, x, timeline[0][1], rtt_ns=-1))  # -1: no link, nothing measured
+            x = plant.advance(x, timeline, k)
             out.ticks = k + 1
     except Diverged as exc:
         out.code, out.reason = exc.exit_code, str(exc)
     finally:
+        out.extra["chains"] = {**plant.chain_stats(), **ctrl.chain_stats()}
         out.wall_s = time.perf_counter() - start
         prec.close()
         crec.close()
@@ -173,7 +224,7 @@ class StopFlag:
 
 def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
               loop: Callable[[Link, Outcome, StopFlag], None], rx: SignalTable, tx: SignalTable,
-              on_fault: Callable[[str], None]) -> Outcome:
+              on_fault: Callable[[str], None], stats: Callable[[], dict[str, Any]]) -> Outcome:
     """The shell both nodes share: placement, link, handshake, loop, orderly end."""
     events = EventLog(out_dir / "events.jsonl", role)
     out = Outcome(role)
@@ -215,6 +266,7 @@ def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
         raise
     finally:
         out.frames = dict(link.counters)
+        out.extra["chains"] = stats()
         link.close(reason=bye)
         out.write(out_dir)
         events.emit("exit", code=out.code, reason=out.reason, ticks=out.ticks, wall_s=out.wall_s)
@@ -232,7 +284,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
         rate, substeps, ticks = cfg.run.control_rate_hz, cfg.substeps, cfg.run.ticks
         realtime = cfg.run.mode == "realtime"
         spin_ns = cfg.run.spin_us * 1000
-        x, u = state["x"], model.safe_input()
+        x = state["x"]
         start = time.monotonic_ns() + 2_000_000
         t0 = time.perf_counter()
         try:
@@ -245,17 +297,18 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                     deadline = start + k * NS_PER_S // rate
                     next_deadline = start + (k + 1) * NS_PER_S // rate
                     lateness = wait_until(deadline, spin_ns)
-                sent = link.send(k, k * substeps, model.measure(x, k))
+                sent = link.send(k, k * substeps, core.outbound(x, k))
                 frame = link.wait_data(k, next_deadline)
-                if frame is None:
+                if frame is None:  # realtime: the answer missed its deadline; the chain holds
                     missed, rtt = 1, -1
                 else:
                     rtt = time.monotonic_ns() - sent
-                    u = list(frame.values)
+                    core.inbound(k, frame.values)
                     if realtime and lateness > NS_PER_S // rate:
                         missed = 1
-                rec.write(core.row(k, x, u, lateness, rtt, missed))
-                x = core.advance(x, u, k)
+                timeline = core.timeline(k)
+                rec.write(core.row(k, x, timeline[0][1], lateness, rtt, missed))
+                x = core.advance(x, timeline, k)
                 state["x"], state["tick"] = x, k + 1
                 out.ticks = k + 1
         finally:
@@ -267,8 +320,8 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
         events.emit("safe_state", inputs=dict(zip(model.inputs.names, safe)), reason=reason)
 
     try:
-        return _run_node("plant", cfg, endpoint, out_dir, cpu, loop,
-                         rx=model.inputs, tx=model.outputs, on_fault=on_fault)
+        return _run_node("plant", cfg, endpoint, out_dir, cpu, loop, rx=model.inputs, tx=model.outputs,
+                         on_fault=on_fault, stats=core.chain_stats)
     finally:
         rec.close()
 
@@ -300,7 +353,7 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
         events.emit("safe_state", outputs="no further commands", reason=reason)
 
     try:
-        return _run_node("controller", cfg, endpoint, out_dir, cpu, loop,
-                         rx=law.inputs, tx=law.outputs, on_fault=on_fault)
+        return _run_node("controller", cfg, endpoint, out_dir, cpu, loop, rx=law.inputs, tx=law.outputs,
+                         on_fault=on_fault, stats=core.chain_stats)
     finally:
         rec.close()

@@ -165,12 +165,13 @@ class QuadrotorPlant:
         w0 = self.params.hover_speed_rad_s() if i.rotors_at_hover else 0.0
         return [*i.position_m, *i.attitude_rad, *i.velocity_m_s, *i.angular_rate_rad_s, w0, w0, w0, w0]
 
-    def advance(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
+    def advance(self, x: Sequence[float], u: Sequence[float], tick: int, first: int = 0,
+                count: int | None = None) -> list[float]:
         w_cmd = mix(self.params, u)
         f, step, h = self._f, self._step, self.h
         base = tick * self.substeps
         xs = list(x)
-        for j in range(self.substeps):
+        for j in range(first, first + (self.substeps - first if count is None else count)):
             xs = step(f, (base + j) * h, xs, w_cmd, h)
         return xs
 

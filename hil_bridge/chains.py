@@ -1,0 +1,329 @@
+"""The signal chain between the two boards, one object per end and direction.
+
+Measurements (plant -> controller)::
+
+    truth -> sensor (gain, bias, noise, filter) -> volts = units * volts_per_unit + offset_v
+          -> plant-board DAC -> link (impairment) -> controller-board ADC, sampled at the tick
+          -> units = (volts - offset_v) / volts_per_unit -> law
+
+Commands (controller -> plant)::
+
+    law -> dac: volts -> controller DAC -> link -> plant-board ADC -> units -> actuator
+           pwm: duty in [0, 1] of [unit_min, unit_max], quantised by the counter -> link ->
+                averaged duty, or the switching instants themselves at the sub-steps they fall in
+           esc: 1000-2000 us pulse of [unit_min, unit_max] -> link -> read at the ESC's rate
+
+Every stage is the identity when set to ideal, and then the chain changes no bit: an ideal HIL
+run equals the offline run. Saturations and the impairments' realised statistics are counted.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil_bridge.converters import (
+    Converter,
+    ConverterSpec,
+    Esc,
+    EscSpec,
+    Pwm,
+    PwmSpec,
+    Sensor,
+    SensorSpec,
+)
+from hil_bridge.impair import Impairment, ImpairmentSpec
+
+BOARDS_DIR = Path(__file__).resolve().parent / "boards"
+IDEAL = "ideal"
+
+
+@dataclass(frozen=True)
+class MeasureSpec(SensorSpec):
+    """One measured signal's chain (every field has an ideal default)."""
+
+    volts_per_unit: float = field(default=1.0, metadata={"min_exclusive": 0.0})
+    offset_v: float = 0.0
+    dac: str = IDEAL
+    """A DAC of the board profile (``dac`` on the ds1104), or ``ideal``."""
+    adc: str = IDEAL
+    """An ADC of the board profile (``adc16``, ``adc12`` on the ds1104), or ``ideal``."""
+    safe_value: float = 0.0
+    """What the controller sees when the link's ``on_missing`` is ``safe`` and no frame came."""
+
+
+@dataclass(frozen=True)
+class CommandSpec:
+    """One command's chain."""
+
+    output: str = field(default=IDEAL, metadata={"choices": (IDEAL, "dac", "pwm", "esc")})
+    volts_per_unit: float = field(default=1.0, metadata={"min_exclusive": 0.0})
+    offset_v: float = 0.0
+    dac: str = "dac"
+    adc: str = IDEAL
+    """The plant board's ADC that reads a DAC command (``ideal``: read exactly)."""
+    pwm: str = "pwm"
+    unit_min: float = 0.0
+    """pwm/esc: the command value that maps to duty 0 / the shortest pulse."""
+    unit_max: float = 1.0
+    carrier_hz: float = field(default=10000.0, metadata={"min_exclusive": 0.0})
+    dead_time_s: float = field(default=0.0, metadata={"min": 0.0})
+    alignment: str = field(default="center", metadata={"choices": ("center", "edge")})
+    pwm_mode: str = field(default="average", metadata={"choices": ("average", "switching")})
+    esc: EscSpec = EscSpec()
+    safe_value: float = 0.0
+    """What the plant applies when ``on_missing`` is ``safe`` and no frame came."""
+
+
+@dataclass(frozen=True)
+class BoardProfile:
+    name: str
+    description: str
+    adc: Mapping[str, ConverterSpec]
+    dac: Mapping[str, ConverterSpec]
+    pwm: Mapping[str, PwmSpec]
+
+    def converter(self, kind: str, name: str) -> ConverterSpec | None:
+        """The named ADC or DAC; None for ``ideal``; KeyError naming the choices otherwise."""
+        if name == IDEAL:
+            return None
+        table = self.adc if kind == "adc" else self.dac
+        if name not in table:
+            raise KeyError(f"one of {', '.join([IDEAL, *table])} (the {self.name} profile's {kind}s)")
+        return table[name]
+
+
+def load_profile(name_or_path: str) -> BoardProfile:
+    """A profile by name (``hil_bridge/boards/NAME.toml``) or by path to a TOML file of that form."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = BOARDS_DIR / f"{name_or_path}.toml"
+    if not path.exists():
+        known = ", ".join(sorted(p.stem for p in BOARDS_DIR.glob("*.toml")))
+        raise FileNotFoundError(f"one of {known}, or a path to a profile TOML; {name_or_path!r} not found")
+    from hil_bridge.config import build  # a profile is checked like any config table
+    raw = tomllib.loads(path.read_text())
+    src = str(path)
+
+    def table(kind: str, cls: type) -> dict[str, Any]:
+        return {n: build(cls, t, f"{kind}.{n}", src) for n, t in raw.get(kind, {}).items()}
+
+    return BoardProfile(raw.get("name", path.stem), raw.get("description", ""),
+                        table("adc", ConverterSpec), table("dac", ConverterSpec), table("pwm", PwmSpec))
+
+
+def _maybe(spec: ConverterSpec | None, rng: np.random.Generator | None = None) -> Converter | None:
+    return Converter(spec, rng) if spec is not None else None
+
+
+class Inbox:
+    """The receiving end of one direction: frames queued by due sub-step, released in time."""
+
+    def __init__(self, impairment: Impairment) -> None:
+        self.impairment = impairment
+        self._queue: list[tuple[int, int, Sequence[float]]] = []
+        self._order = 0
+
+    def push(self, send_substep: int, values: Sequence[float]) -> None:
+        for due in self.impairment.deliveries(send_substep):
+            heapq.heappush(self._queue, (due, self._order, values))  # arrival order breaks ties
+            self._order += 1
+
+    def release(self, until_substep: int) -> list[tuple[int, Sequence[float]]]:
+        """Every frame due at or before ``until_substep``, in arrival order."""
+        out = []
+        while self._queue and self._queue[0][0] <= until_substep:
+            due, _, values = heapq.heappop(self._queue)
+            out.append((due, values))
+        return out
+
+
+class MeasureOut:
+    """Plant side: truth -> sensor -> volts -> plant-board DAC."""
+
+    def __init__(self, specs: Sequence[MeasureSpec], profile: BoardProfile, dt_s: float,
+                 rng: np.random.Generator) -> None:
+        self.specs = specs
+        self.ideal = all(s == MeasureSpec() for s in specs)
+        self.sensors = [Sensor(s, dt_s, rng) for s in specs]
+        self.dacs = [_maybe(profile.converter("dac", s.dac)) for s in specs]
+
+    def __call__(self, truth: Sequence[float]) -> list[float]:
+        if self.ideal:
+            return list(truth)
+        out = []
+        for x, s, sensor, dac in zip(truth, self.specs, self.sensors, self.dacs):
+            v = sensor(x) * s.volts_per_unit + s.offset_v
+            out.append(dac(v) if dac is not None else v)
+        return out
+
+
+class MeasureIn:
+    """Controller side: link -> ADC sampled at the tick -> units."""
+
+    def __init__(self, specs: Sequence[MeasureSpec], profile: BoardProfile, link: ImpairmentSpec,
+                 substeps: int, plant_rate_hz: int, rng: np.random.Generator) -> None:
+        self.specs, self.substeps, self.link = specs, substeps, link
+        self.ideal = link.ideal and all(s == MeasureSpec() for s in specs)
+        self.inbox = Inbox(Impairment(link, plant_rate_hz, rng))
+        self.adcs = [_maybe(profile.converter("adc", s.adc), rng) for s in specs]
+        self.held: list[float] = [s.safe_value * s.volts_per_unit + s.offset_v for s in specs]
+        self.missing = 0
+
+    def __call__(self, tick: int, wire: Sequence[float]) -> list[float]:
+        if self.ideal:
+            return list(wire)
+        now = tick * self.substeps
+        self.inbox.push(now, wire)
+        released = self.inbox.release(now)
+        if released:
+            self.held = list(released[-1][1])
+        else:
+            self.missing += 1
+            if self.link.on_missing == "safe":
+                self.held = [s.safe_value * s.volts_per_unit + s.offset_v for s in self.specs]
+        out = []
+        for v, s, adc in zip(self.held, self.specs, self.adcs):
+            sampled = adc(v) if adc is not None else v
+            out.append((sampled - s.offset_v) / s.volts_per_unit)
+        return out
+
+
+class CommandOut:
+    """Controller side: command -> DAC volts, PWM duty, or ESC pulse width."""
+
+    def __init__(self, specs: Sequence[CommandSpec], profile: BoardProfile) -> None:
+        self.specs = specs
+        self.ideal = all(s.output == IDEAL for s in specs)
+        self.dacs = [_maybe(profile.converter("dac", s.dac)) if s.output == "dac" else None
+                     for s in specs]
+        self.pwms = [Pwm(profile.pwm[s.pwm], s.carrier_hz, s.dead_time_s, s.alignment)
+                     if s.output == "pwm" else None for s in specs]
+        self.escs = [Esc(s.esc, s.unit_min, s.unit_max) if s.output == "esc" else None for s in specs]
+        self.saturated = 0
+
+    def __call__(self, u: Sequence[float]) -> list[float]:
+        if self.ideal:
+            return list(u)
+        out = []
+        for x, s, dac, pwm, esc in zip(u, self.specs, self.dacs, self.pwms, self.escs):
+            if dac is not None:
+                out.append(dac(x * s.volts_per_unit + s.offset_v))
+            elif pwm is not None:
+                duty = (x - s.unit_min) / (s.unit_max - s.unit_min)
+                if not 0.0 <= duty <= 1.0:
+                    self.saturated += 1
+                out.append(pwm.quantise(duty))
+            elif esc is not None:
+                out.append(esc.pulse_us(x))
+            else:
+                out.append(x)
+        return out
+
+    def saturations(self) -> int:
+        return (self.saturated + sum(c.saturated for c in self.dacs if c)
+                + sum(e.saturated for e in self.escs if e))
+
+
+class CommandIn:
+    """Plant side: link -> what the actuator gets, as a timeline over the tick's sub-steps."""
+
+    def __init__(self, specs: Sequence[CommandSpec], profile: BoardProfile, link: ImpairmentSpec,
+                 substeps: int, plant_rate_hz: int, initial: Sequence[float],
+                 rng: np.random.Generator) -> None:
+        self.specs, self.substeps, self.link, self.h = specs, substeps, link, 1.0 / plant_rate_hz
+        self.ideal = link.ideal and all(s.output == IDEAL for s in specs)
+        self.inbox = Inbox(Impairment(link, plant_rate_hz, rng))
+        self.adcs = [_maybe(profile.converter("adc", s.adc), rng) if s.output == "dac" else None
+                     for s in specs]
+        self.pwms = [Pwm(profile.pwm[s.pwm], s.carrier_hz, s.dead_time_s, s.alignment)
+                     if s.output == "pwm" else None for s in specs]
+        self.escs = [Esc(s.esc, s.unit_min, s.unit_max) if s.output == "esc" else None for s in specs]
+        self.esc_period = [round(plant_rate_hz / s.esc.rate_hz) if s.output == "esc" else 0
+                           for s in specs]
+        self.wire: Sequence[float] | None = None  # the frame in force at the end of the last tick
+        self.u = list(initial)
+        self.missing = 0
+        self._pending: Sequence[float] = ()
+
+    def receive(self, tick: int, wire: Sequence[float]) -> None:
+        if self.ideal:
+            self._pending = wire
+        else:
+            self.inbox.push(tick * self.substeps, wire)
+
+    def _read(self, i: int, w: float) -> float:
+        """The actuator value that wire value ``w`` of channel ``i`` stands for."""
+        s = self.specs[i]
+        if s.output == "dac":
+            adc = self.adcs[i]
+            return ((adc(w) if adc is not None else w) - s.offset_v) / s.volts_per_unit
+        if s.output == "pwm":
+            return s.unit_min + w * (s.unit_max - s.unit_min)
+        if s.output == "esc":
+            esc = self.escs[i]
+            assert esc is not None
+            return esc.value(w)
+        return w
+
+    def _channel(self, i: int, wires: list[tuple[int, Sequence[float]]],
+                 start: int) -> list[tuple[int, float]]:
+        """Channel i's changes over the tick: [(offset, value)], from the wire's changes."""
+        s, pwm, period = self.specs[i], self.pwms[i], self.esc_period[i]
+        if period:  # the ESC latches the last pulse at its own frame instants
+            out = []
+            for j in range(self.substeps):
+                if (start + j) % period == 0:
+                    w = next((v for off, v in reversed(wires) if off <= j), None)
+                    if w is not None:
+                        out.append((j, self._read(i, w[i])))
+            return out
+        if pwm is not None and s.pwm_mode == "switching":
+            out = []
+            for n, (off, w) in enumerate(wires):
+                end = wires[n + 1][0] if n + 1 < len(wires) else self.substeps
+                for t, state in pwm.edges(w[i], (start + off) * self.h, (start + end) * self.h):
+                    j = min(max(math.ceil(t / self.h - 1e-9) - start, 0), self.substeps - 1)
+                    out.append((j, s.unit_max if state else s.unit_min))
+            return out
+        return [(off, self._read(i, w[i])) for off, w in wires]
+
+    def timeline(self, tick: int) -> list[tuple[int, list[float]]]:
+        """[(first sub-step offset, input)] covering the tick, in order, starting at offset 0."""
+        if self.ideal:
+            self.u = list(self._pending)
+            return [(0, self.u)]
+        start = tick * self.substeps
+        released = self.inbox.release(start + self.substeps - 1)
+        wires: list[tuple[int, Sequence[float]]] = [] if self.wire is None else [(0, self.wire)]
+        for due, values in released:  # in arrival order; several at one sub-step: the last wins
+            wires.append((max(due, start) - start, values))
+        if not released:
+            self.missing += 1
+            if self.link.on_missing == "safe":
+                self.u = [s.safe_value for s in self.specs]
+                return [(0, list(self.u))]
+        changes: dict[int, dict[int, float]] = {0: {}}
+        for i in range(len(self.specs)):
+            for off, value in self._channel(i, wires, start):
+                changes.setdefault(off, {})[i] = value
+        timeline = []
+        u = list(self.u)
+        for off in sorted(changes):
+            for i, value in changes[off].items():
+                u[i] = value
+            timeline.append((off, list(u)))
+        if released:
+            self.wire = released[-1][1]
+        self.u = u
+        return timeline
+
+    def saturations(self) -> int:
+        return sum(c.saturated for c in self.adcs if c)

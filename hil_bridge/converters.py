@@ -1,0 +1,169 @@
+"""The boards' signal stages: sensor, conditioning, ADC/DAC, PWM unit, ESC pulse output.
+
+Each stage is a small object built from its parameters and (when noisy) a seeded generator; it
+holds only the state its physics needs (a filter's output, a saturation count). All work on one
+float at a time: a chain of them runs per signal, per tick.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+CONVERTER_BITS = {"min": 1, "max": 32}
+
+
+@dataclass(frozen=True)
+class ConverterSpec:
+    """An ADC or a DAC: ``bits`` over [min_v, max_v] (LSB = range / 2**bits)."""
+
+    bits: int = field(default=16, metadata=CONVERTER_BITS)
+    min_v: float = -10.0
+    max_v: float = 10.0
+    channels: int = field(default=0, metadata={"min": 0})
+    """How many signals the board can route through this converter (0: no limit)."""
+    noise_v: float = field(default=0.0, metadata={"min": 0.0})
+    """Input-referred white noise, volts rms (ADC)."""
+    offset_v: float = 0.0
+    gain_error: float = 0.0
+    """Relative gain error: the converter sees (1 + gain_error) v."""
+
+
+class Converter:
+    """Quantise with saturation (counted), after gain error, offset and noise."""
+
+    def __init__(self, spec: ConverterSpec, rng: np.random.Generator | None = None) -> None:
+        if spec.min_v >= spec.max_v:
+            raise ValueError(f"min_v {spec.min_v} must be below max_v {spec.max_v}")
+        self.spec = spec
+        self.lsb = (spec.max_v - spec.min_v) / 2.0**spec.bits
+        self.top = 2**spec.bits - 1
+        self.rng = rng
+        self.saturated = 0
+
+    def __call__(self, v: float) -> float:
+        s = self.spec
+        v = v * (1.0 + s.gain_error) + s.offset_v
+        if s.noise_v and self.rng is not None:
+            v += s.noise_v * float(self.rng.standard_normal())
+        code = math.floor((v - s.min_v) / self.lsb + 0.5)  # round half up: no banker's rounding
+        if code < 0 or code > self.top:
+            self.saturated += 1
+            code = 0 if code < 0 else self.top
+        return s.min_v + code * self.lsb
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    gain: float = 1.0
+    bias: float = 0.0
+    noise_std: float = field(default=0.0, metadata={"min": 0.0})
+    """White noise added to the measurement, in the signal's units (rms)."""
+    filter_tau_s: float = field(default=0.0, metadata={"min": 0.0})
+    """First-order low-pass time constant (0: none), discretised exactly at the tick."""
+
+
+class Sensor:
+    def __init__(self, spec: SensorSpec, dt_s: float, rng: np.random.Generator) -> None:
+        self.spec, self.rng = spec, rng
+        self.alpha = math.exp(-dt_s / spec.filter_tau_s) if spec.filter_tau_s > 0 else 0.0
+        self.state: float | None = None
+
+    def __call__(self, x: float) -> float:
+        s = self.spec
+        y = s.gain * x + s.bias
+        if s.noise_std:
+            y += s.noise_std * float(self.rng.standard_normal())
+        if self.alpha:
+            self.state = y if self.state is None else self.alpha * self.state + (1.0 - self.alpha) * y
+            return self.state
+        return y
+
+
+@dataclass(frozen=True)
+class PwmSpec:
+    clock_hz: float = field(default=10e6, metadata={"min_exclusive": 0.0})
+    """Counter clock: the timer resolution is 1 / clock_hz."""
+    channels: int = field(default=0, metadata={"min": 0})
+
+
+class Pwm:
+    """A PWM unit: duty quantised to whole counter ticks; switching instants with dead time.
+
+    ``duty`` is in [0, 1], the fraction of the carrier period the high-side switch is on.
+    Edge-aligned: on at the start of each period. Centre-aligned: on-time centred in the period.
+    Dead time delays each turn-on edge of the complementary pair by ``dead_time_s``.
+    """
+
+    def __init__(self, spec: PwmSpec, carrier_hz: float, dead_time_s: float = 0.0,
+                 alignment: str = "center") -> None:
+        if carrier_hz <= 0 or carrier_hz > spec.clock_hz / 2:
+            raise ValueError(f"carrier {carrier_hz} Hz must be in (0, clock/2 = {spec.clock_hz / 2:g} Hz]")
+        self.spec, self.carrier_hz = spec, carrier_hz
+        self.dead_time_s, self.alignment = dead_time_s, alignment
+        self.period_counts = round(spec.clock_hz / carrier_hz)
+        self.period_s = self.period_counts / spec.clock_hz
+
+    def quantise(self, duty: float) -> float:
+        """The duty the counter can express closest to ``duty`` (clipped to [0, 1])."""
+        d = min(max(duty, 0.0), 1.0)
+        return math.floor(d * self.period_counts + 0.5) / self.period_counts
+
+    def edges(self, duty: float, t0: float, t1: float) -> list[tuple[float, int]]:
+        """Switching instants of the high side in [t0, t1): (time, state 1 on / 0 off).
+
+        The dead time delays each turn-on edge; the complementary low side (not returned) turns
+        on ``dead_time_s`` after each turn-off.
+        """
+        d = self.quantise(duty)
+        p = self.period_s
+        on_time = d * p
+        out: list[tuple[float, int]] = []
+        k = math.floor(t0 / p)
+        while k * p < t1:
+            start = k * p
+            if self.alignment == "center":
+                rise, fall = start + (p - on_time) / 2.0, start + (p + on_time) / 2.0
+            else:
+                rise, fall = start, start + on_time
+            if on_time > self.dead_time_s:
+                for t, s in ((rise + self.dead_time_s, 1), (fall, 0)):
+                    if t0 <= t < t1:
+                        out.append((t, s))
+            k += 1
+        return out
+
+
+@dataclass(frozen=True)
+class EscSpec:
+    rate_hz: float = field(default=400.0, metadata={"min_exclusive": 0.0})
+    """Pulse repetition rate: the ESC reads a new command this often."""
+    resolution_us: float = field(default=1.0, metadata={"min_exclusive": 0.0})
+    min_us: float = 1000.0
+    max_us: float = 2000.0
+
+
+class Esc:
+    """A hobby-ESC pulse output: the command range maps onto min_us..max_us pulses."""
+
+    def __init__(self, spec: EscSpec, unit_min: float, unit_max: float) -> None:
+        if unit_min >= unit_max:
+            raise ValueError(f"unit_min {unit_min} must be below unit_max {unit_max}")
+        self.spec, self.unit_min, self.unit_max = spec, unit_min, unit_max
+        self.saturated = 0
+
+    def pulse_us(self, value: float) -> float:
+        s = self.spec
+        frac = (value - self.unit_min) / (self.unit_max - self.unit_min)
+        if frac < 0.0 or frac > 1.0:
+            self.saturated += 1
+            frac = min(max(frac, 0.0), 1.0)
+        width = s.min_us + frac * (s.max_us - s.min_us)
+        return math.floor(width / s.resolution_us + 0.5) * s.resolution_us
+
+    def value(self, pulse_us: float) -> float:
+        s = self.spec
+        frac = (pulse_us - s.min_us) / (s.max_us - s.min_us)
+        return self.unit_min + frac * (self.unit_max - self.unit_min)
