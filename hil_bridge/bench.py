@@ -15,6 +15,7 @@ import time
 import timeit
 from pathlib import Path
 
+import numpy as np
 import zmq
 
 from hil_bridge import config
@@ -84,6 +85,32 @@ def fifo_allowed() -> bool:
     return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0
 
 
+def chain_cost_us(n: int) -> tuple[float, float]:
+    """Per tick: 12 measurements and 4 commands through ds1104 chains and an impaired link, and
+    the same calls with ideal chains (the baseline), in microseconds."""
+    from hil_bridge.chains import CommandIn, CommandOut, MeasureIn, MeasureOut
+    costs = []
+    bench = config.load(CONFIG.with_name("quadrotor-pid-ds1104.toml"), ["board.warn_channels=false"])
+    for cfg in (bench, config.load(CONFIG)):
+        rng = np.random.default_rng(0)
+        names_y = list(cfg.measure)
+        names_u = list(cfg.command)
+        mo = MeasureOut([cfg.measure[k] for k in names_y], cfg.profile, cfg.dt_s, rng)
+        mi = MeasureIn([cfg.measure[k] for k in names_y], cfg.profile, cfg.link.up, cfg.substeps,
+                       cfg.plant.rate_hz, rng)
+        co = CommandOut([cfg.command[k] for k in names_u], cfg.profile)
+        ci = CommandIn([cfg.command[k] for k in names_u], cfg.profile, cfg.link.down, cfg.substeps,
+                       cfg.plant.rate_hz, [0.0] * 4, rng)
+        y, u = [0.1 * i for i in range(12)], [4.7, 0.01, -0.01, 0.001]
+        t0 = time.perf_counter()
+        for k in range(n):
+            mi(k, mo(y))
+            ci.receive(k, co(u))
+            ci.timeline(k)
+        costs.append((time.perf_counter() - t0) / n * 1e6)
+    return costs[0], costs[1]
+
+
 def plant_cost_us(n: int) -> float:
     cfg = config.load(CONFIG)
     core = PlantCore(cfg)
@@ -124,9 +151,14 @@ def main(quick: bool = False) -> int:
     if not fifo_allowed():
         print("   (SCHED_FIFO refused here: rows with a real-time priority were left out)")
 
+    chains, ideal = chain_cost_us(2000 if quick else 20000)
+    print("\n3. board chains, 16 signals (12 measurements, 4 commands; ds1104 converters, delay + jitter)")
+    print(f"   {chains:.1f} us per tick against {ideal:.1f} us with ideal chains: "
+          f"{chains - ideal:.1f} us added")
+
     pp = pingpong(same, same, n_pp)
     cost = plant_cost_us(2000 if quick else 20000)
-    print("\n3. plant cost (quadrotor, RK4) per sub-step, against the same-CPU ping-pong round trip")
+    print("\n4. plant cost (quadrotor, RK4) per sub-step, against the same-CPU ping-pong round trip")
     print(f"   {cost:.2f} us per sub-step = {cost * pp / 1e6:.3f} round trips ({1e6 / pp:.1f} us each)")
     return 0
 

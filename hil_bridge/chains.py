@@ -38,6 +38,7 @@ from hil_bridge.converters import (
     PwmSpec,
     Sensor,
     SensorSpec,
+    convert_all,
 )
 from hil_bridge.impair import Impairment, ImpairmentSpec
 
@@ -113,7 +114,13 @@ def load_profile(name_or_path: str) -> BoardProfile:
     src = str(path)
 
     def table(kind: str, cls: type) -> dict[str, Any]:
-        return {n: build(cls, t, f"{kind}.{n}", src) for n, t in raw.get(kind, {}).items()}
+        out = {n: build(cls, t, f"{kind}.{n}", src) for n, t in raw.get(kind, {}).items()}
+        for n, spec in out.items():
+            if isinstance(spec, ConverterSpec) and spec.min_v >= spec.max_v:
+                from hil_bridge.config import ConfigError
+                raise ConfigError(src, f"{kind}.{n}.max_v",
+                                  f"expected a value above min_v ({spec.min_v}), got {spec.max_v}")
+        return out
 
     return BoardProfile(raw.get("name", path.stem), raw.get("description", ""),
                         table("adc", ConverterSpec), table("dac", ConverterSpec), table("pwm", PwmSpec))
@@ -158,11 +165,9 @@ class MeasureOut:
     def __call__(self, truth: Sequence[float]) -> list[float]:
         if self.ideal:
             return list(truth)
-        out = []
-        for x, s, sensor, dac in zip(truth, self.specs, self.sensors, self.dacs):
-            v = sensor(x) * s.volts_per_unit + s.offset_v
-            out.append(dac(v) if dac is not None else v)
-        return out
+        volts = [(x if sensor.identity else sensor(x)) * s.volts_per_unit + s.offset_v
+                 for x, s, sensor in zip(truth, self.specs, self.sensors)]
+        return convert_all(self.dacs, volts)
 
 
 class MeasureIn:
@@ -189,11 +194,8 @@ class MeasureIn:
             self.missing += 1
             if self.link.on_missing == "safe":
                 self.held = [s.safe_value * s.volts_per_unit + s.offset_v for s in self.specs]
-        out = []
-        for v, s, adc in zip(self.held, self.specs, self.adcs):
-            sampled = adc(v) if adc is not None else v
-            out.append((sampled - s.offset_v) / s.volts_per_unit)
-        return out
+        sampled = convert_all(self.adcs, self.held)
+        return [(v - s.offset_v) / s.volts_per_unit for v, s in zip(sampled, self.specs)]
 
 
 class CommandOut:
@@ -248,6 +250,8 @@ class CommandIn:
         self.escs = [Esc(s.esc, s.unit_min, s.unit_max) if s.output == "esc" else None for s in specs]
         self.esc_period = [round(plant_rate_hz / s.esc.rate_hz) if s.output == "esc" else 0
                            for s in specs]
+        self._switching = [s.output == "pwm" and s.pwm_mode == "switching" for s in specs]
+        self.direct = not any(self._switching) and not any(self.esc_period)
         self.wire: Sequence[float] | None = None  # the frame in force at the end of the last tick
         self.u = list(initial)
         self.missing = 0
@@ -302,18 +306,24 @@ class CommandIn:
             return [(0, self.u)]
         start = tick * self.substeps
         released = self.inbox.release(start + self.substeps - 1)
-        wires: list[tuple[int, Sequence[float]]] = [] if self.wire is None else [(0, self.wire)]
-        for due, values in released:  # in arrival order; several at one sub-step: the last wins
-            wires.append((max(due, start) - start, values))
+        arrivals = [(max(due, start) - start, values) for due, values in released]
         if not released:
             self.missing += 1
             if self.link.on_missing == "safe":
                 self.u = [s.safe_value for s in self.specs]
                 return [(0, list(self.u))]
         changes: dict[int, dict[int, float]] = {0: {}}
-        for i in range(len(self.specs)):
-            for off, value in self._channel(i, wires, start):
-                changes.setdefault(off, {})[i] = value
+        if self.direct:  # every channel reads each arriving frame once, where it lands
+            for off, values in arrivals:
+                changes[off] = {i: self._read(i, w) for i, w in enumerate(values)}
+        else:
+            wires = ([] if self.wire is None else [(0, self.wire)]) + arrivals
+            for i in range(len(self.specs)):
+                reads = self._channel(i, wires, start)
+                if self.esc_period[i] == 0 and not self._switching[i] and self.wire is not None:
+                    reads = reads[1:]  # the carried-over frame was read when it arrived
+                for off, value in reads:
+                    changes.setdefault(off, {})[i] = value
         timeline = []
         u = list(self.u)
         for off in sorted(changes):

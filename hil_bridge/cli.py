@@ -13,6 +13,9 @@ from hil_bridge.exits import Exit
 
 def _load(args: argparse.Namespace, extra: Sequence[str] = ()) -> config.Config:
     cfg = config.load(args.config, [*extra, *args.set])
+    if not getattr(args, "quiet", False):
+        for warning in cfg.warnings:
+            print(f"hil {args.command}: warning: {args.config}: {warning}", file=sys.stderr)
     from hil_bridge.runtime import check_cores
     try:
         check_cores(cfg)

@@ -31,6 +31,32 @@ class ConverterSpec:
     """Relative gain error: the converter sees (1 + gain_error) v."""
 
 
+class Draws:
+    """Draws from a generator taken 4096 at a time (a numpy call per draw costs more than the
+    rest of a converter); the same generator gives the same sequence. ``kind`` is a Generator
+    method taking ``size``: ``standard_normal``, ``random``, ..."""
+
+    BLOCK = 4096
+
+    def __init__(self, rng: np.random.Generator, kind: str = "standard_normal", *args: float) -> None:
+        self._draw = getattr(rng, kind)
+        self._args = args
+        self._buf: list[float] = []
+        self._i = 0
+
+    def next(self) -> float:
+        i = self._i
+        if i == len(self._buf):
+            self._buf = self._draw(*self._args, size=self.BLOCK).tolist()
+            i = 0
+        self._i = i + 1
+        return self._buf[i]
+
+
+def Normals(rng: np.random.Generator) -> Draws:
+    return Draws(rng, "standard_normal")
+
+
 class Converter:
     """Quantise with saturation (counted), after gain error, offset and noise."""
 
@@ -40,19 +66,43 @@ class Converter:
         self.spec = spec
         self.lsb = (spec.max_v - spec.min_v) / 2.0**spec.bits
         self.top = 2**spec.bits - 1
-        self.rng = rng
         self.saturated = 0
+        self._min, self._inv_lsb = spec.min_v, 1.0 / self.lsb
+        self._gain, self._offset = 1.0 + spec.gain_error, spec.offset_v
+        self._affine = spec.gain_error != 0.0 or spec.offset_v != 0.0
+        self._sigma = spec.noise_v
+        self._noise = Normals(rng) if spec.noise_v and rng is not None else None
 
     def __call__(self, v: float) -> float:
-        s = self.spec
-        v = v * (1.0 + s.gain_error) + s.offset_v
-        if s.noise_v and self.rng is not None:
-            v += s.noise_v * float(self.rng.standard_normal())
-        code = math.floor((v - s.min_v) / self.lsb + 0.5)  # round half up: no banker's rounding
+        if self._affine:
+            v = v * self._gain + self._offset
+        if self._noise is not None:
+            v += self._sigma * self._noise.next()
+        code = math.floor((v - self._min) * self._inv_lsb + 0.5)  # round half up, not to even
         if code < 0 or code > self.top:
             self.saturated += 1
             code = 0 if code < 0 else self.top
-        return s.min_v + code * self.lsb
+        return self._min + code * self.lsb
+
+
+def convert_all(converters: list[Converter | None], values: list[float]) -> list[float]:
+    """Each value through its converter (None: unchanged): one tight loop for a whole frame."""
+    out = []
+    floor = math.floor
+    for c, v in zip(converters, values):
+        if c is None:
+            out.append(v)
+            continue
+        if c._affine:
+            v = v * c._gain + c._offset
+        if c._noise is not None:
+            v += c._sigma * c._noise.next()
+        code = floor((v - c._min) * c._inv_lsb + 0.5)
+        if code < 0 or code > c.top:
+            c.saturated += 1
+            code = 0 if code < 0 else c.top
+        out.append(c._min + code * c.lsb)
+    return out
 
 
 @dataclass(frozen=True)
@@ -67,15 +117,17 @@ class SensorSpec:
 
 class Sensor:
     def __init__(self, spec: SensorSpec, dt_s: float, rng: np.random.Generator) -> None:
-        self.spec, self.rng = spec, rng
+        self.spec = spec
+        self.identity = spec == SensorSpec()
         self.alpha = math.exp(-dt_s / spec.filter_tau_s) if spec.filter_tau_s > 0 else 0.0
         self.state: float | None = None
+        self._noise = Normals(rng) if spec.noise_std else None
 
     def __call__(self, x: float) -> float:
         s = self.spec
         y = s.gain * x + s.bias
-        if s.noise_std:
-            y += s.noise_std * float(self.rng.standard_normal())
+        if self._noise is not None:
+            y += s.noise_std * self._noise.next()
         if self.alpha:
             self.state = y if self.state is None else self.alpha * self.state + (1.0 - self.alpha) * y
             return self.state

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hil_bridge.converters import Draws
+
 PROBABILITY = {"min": 0.0, "max": 1.0}
 JITTER_DISTS = ("uniform", "normal", "pareto", "paretonormal")
 LOSS_MODELS = ("none", "random", "gilbert-elliott", "markov4")
@@ -77,6 +79,8 @@ class ImpairmentSpec:
 class Impairment:
     def __init__(self, spec: ImpairmentSpec, plant_rate_hz: int, rng: np.random.Generator) -> None:
         self.spec, self.rate, self.rng = spec, plant_rate_hz, rng
+        self._uniform, self._normal = Draws(rng, "random"), Draws(rng, "standard_normal")
+        self._pareto = Draws(rng, "pareto", _PARETO_SHAPE)
         self.z = 0.0  # the last jitter draw, standardised (for the correlation)
         self.state = 1  # loss-model state: 1 good (both models), 2 bad / delivered in a burst, ...
         self.last_due = 0
@@ -86,15 +90,15 @@ class Impairment:
         self._burst = 0
 
     def _standard(self) -> float:
-        d, r = self.spec.jitter_dist, self.rng
+        d = self.spec.jitter_dist
         if d == "uniform":
-            return float(r.uniform(-1.0, 1.0))
+            return 2.0 * self._uniform.next() - 1.0
         if d == "normal":
-            return float(r.standard_normal())
-        p = (float(r.pareto(_PARETO_SHAPE)) - _LOMAX_MEAN) / _LOMAX_STD
+            return self._normal.next()
+        p = (self._pareto.next() - _LOMAX_MEAN) / _LOMAX_STD
         if d == "pareto":
             return p
-        return (0.25 * float(r.standard_normal()) + 0.75 * p) / math.sqrt(0.25**2 + 0.75**2)
+        return (0.25 * self._normal.next() + 0.75 * p) / math.sqrt(0.25**2 + 0.75**2)
 
     def _jitter(self) -> float:
         s = self.spec
@@ -106,17 +110,17 @@ class Impairment:
         return s.jitter_s * self.z
 
     def _lost(self) -> bool:
-        s, r = self.spec, self.rng
+        s, r = self.spec, self._uniform
         if s.loss == "random":
-            return bool(r.random() < s.loss_p)
+            return r.next() < s.loss_p
         if s.loss == "gilbert-elliott":
             good = self.state == 1
-            lost = bool(r.random() < (s.ge_loss_good if good else s.ge_loss_bad))
-            if r.random() < (s.ge_p if good else s.ge_r):
+            lost = r.next() < (s.ge_loss_good if good else s.ge_loss_bad)
+            if r.next() < (s.ge_p if good else s.ge_r):
                 self.state = 2 if good else 1
             return lost
         if s.loss == "markov4":
-            u = float(r.random())
+            u = r.next()
             if self.state == 1:
                 self.state = 4 if u < s.p14 else 3 if u < s.p14 + s.p13 else 1
             elif self.state == 2:
@@ -142,7 +146,7 @@ class Impairment:
         self.sent += 1
         if self.spec.ideal:
             return [send_substep]
-        copies = 2 if self.spec.duplicate and self.rng.random() < self.spec.duplicate else 1
+        copies = 2 if self.spec.duplicate and self._uniform.next() < self.spec.duplicate else 1
         if self._lost():
             self.lost += 1
             self._burst += 1
@@ -154,7 +158,7 @@ class Impairment:
             self.duplicated += 1
         return [self._due(send_substep) for _ in range(copies)]
 
-    def stats(self) -> dict[str, float | int | list[int] | None]:
+    def stats(self) -> dict[str, object]:
         d = np.asarray(self.delays_s)
         bursts = [*self.bursts, *([self._burst] if self._burst else [])]
         return {
@@ -165,4 +169,13 @@ class Impairment:
             "delay_mean_s": float(d.mean()) if d.size else None,
             "delay_std_s": float(d.std()) if d.size else None,
             "delay_max_s": float(d.max()) if d.size else None,
+            "delay_hist": _histogram(d),
         }
+
+
+def _histogram(d: np.ndarray, bins: int = 40) -> dict[str, list[float]] | None:
+    """Realised delays as a histogram (bin edges in seconds, counts), for the report."""
+    if d.size == 0:
+        return None
+    counts, edges = np.histogram(d, bins=bins)
+    return {"edges_s": [float(e) for e in edges], "counts": [int(c) for c in counts]}

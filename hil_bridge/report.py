@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
@@ -88,6 +89,46 @@ def plot_timing(plant: Record, n: int, path: Path) -> Path | None:
     return _save(fig, path)
 
 
+def plot_view(plant: Record, ctrl: Record, n: int, path: Path, window_s: float = 0.05) -> Path | None:
+    """Truth (plant) against view (controller, after the chain) over the run's last ``window_s``."""
+    names = [c for c in ctrl.groups.get("inputs", ()) if c in plant]
+    if not names or n < 2:
+        return None
+    cols = 3
+    rows = math.ceil(len(names) / cols)
+    fig, subs = plt.subplots(rows, cols, figsize=(10, 1.9 * rows), squeeze=False)
+    t = plant["t_s"][:n]
+    keep = t >= t[-1] - window_s
+    for ax, name in zip(subs.flat, names):
+        truth, view = plant[name][:n], ctrl[name][:n]
+        ax.step(t[keep], truth[keep], where="post", lw=1, label="truth")
+        ax.step(t[keep], view[keep], where="post", lw=1, label="view")
+        ax.set_title(f"{name} [{plant.unit(name)}]  max|view-truth| {np.abs(view - truth).max():.3g}",
+                     fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in list(subs.flat)[len(names):]:
+        ax.axis("off")
+    subs[0, 0].legend(fontsize=7)
+    fig.suptitle(f"truth against the controller's view, last {window_s * 1000:g} ms")
+    return _save(fig, path)
+
+
+def plot_delays(summary: dict[str, Any], path: Path) -> Path | None:
+    chains = summary.get("chains", {})
+    hists = {d: chains[d]["delay_hist"] for d in ("up", "down") if chains.get(d, {}).get("delay_hist")}
+    if not hists:
+        return None
+    fig, subs = plt.subplots(1, len(hists), figsize=(4.5 * len(hists), 3.2), squeeze=False)
+    for ax, (direction, h) in zip(subs[0], hists.items()):
+        edges = np.asarray(h["edges_s"]) * 1e6
+        ax.stairs(h["counts"], edges, fill=True)
+        st = chains[direction]
+        ax.set_title(f"link {direction}: lost {st['lost']} of {st['sent']}", fontsize=9)
+        ax.set_xlabel("emulated delay [us]")
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
 def resummarize(run: Path) -> dict[str, Any]:
     """Recompute ``summary.json`` from the records and the run's ``config.toml``.
 
@@ -112,6 +153,8 @@ def report(run: Path) -> Iterator[str]:
     for made in (plot_path(plant, ctrl, n, run / "path3d.png"),
                  plot_errors(plant, ctrl, n, run / "errors.png"),
                  plot_commands(plant, n, run / "commands.png"),
-                 plot_timing(plant, n, run / "timing.png")):
+                 plot_timing(plant, n, run / "timing.png"),
+                 plot_view(plant, ctrl, n, run / "view.png"),
+                 plot_delays(summary, run / "delays.png")):
         if made is not None:
             yield str(made)

@@ -65,6 +65,10 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
         out["link"] = link
     if mode != "offline":
         out["link"]["frames"] = {r: n.get("frames", {}) for r, n in nodes.items()}
+    chains: dict[str, Any] = {}
+    for n in nodes.values():
+        chains.update(n.get("chains", {}))
+    out["chains"] = chains
     failed = {r: n for r, n in nodes.items() if n["exit_code"] != 0}
     first = next(iter(failed.items()), None)
     out["exit"] = {
@@ -106,6 +110,19 @@ def format_summary(s: dict[str, Any]) -> str:
         r = link["lateness"]
         lines.append(f"tick lateness: p50 {_fmt(r['p50_us'], ' us')}, p99 {_fmt(r['p99_us'], ' us')}, "
                      f"max {_fmt(r['max_us'], ' us')}, miss rate {link['miss_rate']:.3%}")
+    ch = s.get("chains", {})
+    for direction in ("up", "down"):
+        st = ch.get(direction)
+        if st and (st.get("delay_mean_s") is not None or st.get("lost")):
+            mean_us = st["delay_mean_s"] * 1e6 if st["delay_mean_s"] is not None else None
+            max_us = st["delay_max_s"] * 1e6 if st["delay_max_s"] is not None else None
+            lines.append(f"link {direction}: delay mean {_fmt(mean_us, ' us')}, max {_fmt(max_us, ' us')}; "
+                         f"lost {st['lost']}/{st['sent']} ({st['loss_rate']:.2%}), mean burst "
+                         f"{_fmt(st['mean_burst'])}, duplicated {st['duplicated']}; "
+                         f"ticks with no new frame: {ch.get(direction + '_missing', 0)}")
+    sats = {k.removesuffix("_saturations"): v for k, v in ch.items() if k.endswith("saturations") and v}
+    if sats:
+        lines.append("saturations: " + ", ".join(f"{k} {v}" for k, v in sats.items()))
     dropped = {f"{r}.{k}": v for r, c in link.get("frames", {}).items() for k, v in c.items() if v}
     if dropped:
         lines.append("dropped frames: " + ", ".join(f"{k}={v}" for k, v in sorted(dropped.items())))

@@ -293,3 +293,46 @@ def test_a_diverging_flight_ends_the_run_cleanly(tmp_path: Path) -> None:
     assert plant["tick"][-1] == plant["tick"][-2] == node["ticks"]
     assert np.isfinite(plant.data).all()
     assert node["ticks"] == json.loads((offline / "offline.node.json").read_text())["ticks"]
+
+
+BENCH = QUAD.parent / "quadrotor-pid-ds1104.toml"
+
+
+def test_the_emulated_bench_is_deterministic_and_equals_its_offline_run(tmp_path: Path) -> None:
+    """Quantisation, converter noise, delays and jitter are all seeded and exact in virtual time:
+    over two processes in lockstep the record is the offline one, bit for bit, with loss and
+    duplication added too."""
+    extra = ("--set", "run.duration_s=2.0", "--set", 'link.up.loss="gilbert-elliott"',
+             "--set", "link.up.ge_p=0.02", "--set", "link.up.ge_r=0.3", "--set", "link.down.duplicate=0.05")
+    offline, run = tmp_path / "offline", tmp_path / "run"
+    r = hil("sim", str(BENCH), "--out", str(offline), *extra)
+    assert r.returncode == 0, r.stderr
+    assert "has 8 channels on a ds1104, but 12 signals use it" in r.stderr  # the board is told
+    r = hil("run", str(BENCH), "--out", str(run), *extra)
+    assert r.returncode == 0, r.stderr
+    assert hil("compare", str(offline), str(run), "--exact").returncode == 0
+    chains = summary(run)["chains"]
+    assert chains["up"]["lost"] > 0 and chains["down"]["duplicated"] > 0
+    assert 0.0 < chains["up"]["loss_rate"] < 0.2
+    # A different seed draws other noise: the check above is not vacuous.
+    other = tmp_path / "other"
+    assert hil("sim", str(BENCH), "--out", str(other), *extra, "--set", "run.seed=2").returncode == 0
+    assert hil("compare", str(offline), str(other), "--exact").returncode == 1
+
+
+def test_compare_shows_what_the_bench_changed(tmp_path: Path) -> None:
+    """Against the ideal flight, the controller's view of z now differs from the truth by the
+    converters (16-bit ADC at 1 V/m: LSB 0.3 mm, noise 0.7 mV rms = 0.7 mm) and the link's age
+    (up to about 1 ms at 0.1 m/s of climb: 0.1 mm): within five noise standard deviations
+    (3.5 mm) after start-up, but not zero."""
+    ideal, bench = tmp_path / "ideal", tmp_path / "bench"
+    assert hil("sim", str(QUAD), "--out", str(ideal), *SHORT).returncode == 0
+    assert hil("sim", str(BENCH), "--out", str(bench), *SHORT).returncode == 0
+    r = hil("compare", str(ideal), str(bench))
+    assert r.returncode == 0 and "not identical" in r.stdout
+    plant, ctrl = load_record(bench / "plant"), load_record(bench / "controller")
+    view_error = np.abs(ctrl["z"] - plant["z"])[100:]
+    assert 0.0 < view_error.max() < 3.5e-3
+    r = hil("report", str(bench))
+    assert r.returncode == 0, r.stderr
+    assert (bench / "view.png").stat().st_size > 10_000 and (bench / "delays.png").stat().st_size > 10_000
