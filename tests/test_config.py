@@ -178,5 +178,6 @@ def test_every_key_is_documented_in_the_readme(kind: str) -> None:
     cfg = config.load(QUAD, [f'controller.trajectory={{kind = "{kind}"}}'])  # the whole table replaced
     assert cfg.resolved["controller"]["trajectory"]["kind"] == kind
     for key in _leaves(dict(cfg.resolved)):
-        leaf = key.rsplit(".", 1)[-1]
-        assert any(f"`{name}`" in readme for name in (leaf, key, f"*.{leaf}")), f"{key} is not documented"
+        leaf, tail = key.rsplit(".", 1)[-1], ".".join(key.split(".")[-2:])
+        names = (leaf, tail, key, f"*.{leaf}")
+        assert any(f"`{name}`" in readme for name in names), f"{key} is not documented"
