@@ -218,3 +218,33 @@ def test_too_many_signals_for_the_board_is_told() -> None:
     assert any("adc 'adc16' has 4 channels on a ds1104, but 12 signals use it" in w for w in cfg.warnings)
     quiet = config.load(QUAD, ['board.profile="ds1104"', 'measure.adc="adc16"', "board.warn_channels=false"])
     assert quiet.warnings == ()
+
+
+def test_a_missing_command_applies_the_safe_value_when_asked() -> None:
+    """Every second frame lost (4-state model forced into alternation): those ticks get the
+    safe value with on_missing = "safe", and keep the last command with "hold"."""
+    for policy, expected in (("safe", -5.0), ("hold", 2.0)):
+        link = ImpairmentSpec(loss="markov4", p14=1.0, on_missing=policy)  # 1 -> 4 (lost) -> 1 -> ...
+        cin = CommandIn([CommandSpec(safe_value=-5.0)], DS1104, link, substeps=4, plant_rate_hz=4000,
+                        initial=[0.0], rng=np.random.default_rng(0))
+        seen = []
+        for k in range(6):
+            cin.receive(k, [2.0])
+            seen.append(cin.timeline(k)[-1][1][0])
+        assert seen[1::2] == [2.0, 2.0, 2.0]  # delivered ticks
+        assert seen[0::2] == [0.0 if policy == "hold" else -5.0] + [expected] * 2
+
+
+def test_the_esc_reads_the_pulse_at_its_own_rate() -> None:
+    """A 500 Hz ESC under a 1 kHz loop, 10 kHz sub-steps: a new command is taken only every
+    20 sub-steps, so a change sent at an odd tick waits for the next ESC frame."""
+    spec = CommandSpec(output="esc", unit_min=0.0, unit_max=10.0, esc=EscSpec(rate_hz=500.0))
+    cin = CommandIn([spec], DS1104, ImpairmentSpec(), substeps=10, plant_rate_hz=10_000, initial=[0.0],
+                    rng=np.random.default_rng(0))
+    out = {}
+    for k in range(4):
+        cin.receive(k, [Esc(spec.esc, 0.0, 10.0).pulse_us(4.0 if k >= 1 else 2.0)])
+        out[k] = cin.timeline(k)
+    assert out[0] == [(0, [2.0])]            # ESC frame at sub-step 0
+    assert out[1] == [(0, [2.0])]            # tick 1 starts at sub-step 10: no ESC frame in it
+    assert out[2] == [(0, [4.0])]            # sub-step 20: the ESC takes the new pulse
