@@ -22,6 +22,7 @@ from __future__ import annotations
 import heapq
 import math
 import tomllib
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +32,7 @@ import numpy as np
 
 from hil_bridge.converters import (
     Converter,
+    ConverterBank,
     ConverterSpec,
     Esc,
     EscSpec,
@@ -38,7 +40,6 @@ from hil_bridge.converters import (
     PwmSpec,
     Sensor,
     SensorSpec,
-    convert_all,
 )
 from hil_bridge.impair import Impairment, ImpairmentSpec
 
@@ -135,17 +136,27 @@ class Inbox:
 
     def __init__(self, impairment: Impairment) -> None:
         self.impairment = impairment
+        self._fifo = not impairment.spec.reorder  # due times never decrease: a queue suffices
         self._queue: list[tuple[int, int, Sequence[float]]] = []
+        self._line: deque[tuple[int, Sequence[float]]] = deque()
         self._order = 0
 
     def push(self, send_substep: int, values: Sequence[float]) -> None:
         for due in self.impairment.deliveries(send_substep):
-            heapq.heappush(self._queue, (due, self._order, values))  # arrival order breaks ties
-            self._order += 1
+            if self._fifo:
+                self._line.append((due, values))
+            else:
+                heapq.heappush(self._queue, (due, self._order, values))  # arrival order breaks ties
+                self._order += 1
 
     def release(self, until_substep: int) -> list[tuple[int, Sequence[float]]]:
         """Every frame due at or before ``until_substep``, in arrival order."""
         out = []
+        if self._fifo:
+            line = self._line
+            while line and line[0][0] <= until_substep:
+                out.append(line.popleft())
+            return out
         while self._queue and self._queue[0][0] <= until_substep:
             due, _, values = heapq.heappop(self._queue)
             out.append((due, values))
@@ -160,14 +171,16 @@ class MeasureOut:
         self.specs = specs
         self.ideal = all(s == MeasureSpec() for s in specs)
         self.sensors = [Sensor(s, dt_s, rng) for s in specs]
+        self._sensing = not all(s.identity for s in self.sensors)
         self.dacs = [_maybe(profile.converter("dac", s.dac)) for s in specs]
+        self.bank = ConverterBank(self.dacs, pre=[(s.volts_per_unit, s.offset_v) for s in specs])
 
     def __call__(self, truth: Sequence[float]) -> list[float]:
         if self.ideal:
             return list(truth)
-        volts = [(x if sensor.identity else sensor(x)) * s.volts_per_unit + s.offset_v
-                 for x, s, sensor in zip(truth, self.specs, self.sensors)]
-        return convert_all(self.dacs, volts)
+        if self._sensing:
+            truth = [x if sensor.identity else sensor(x) for x, sensor in zip(truth, self.sensors)]
+        return self.bank(truth)
 
 
 class MeasureIn:
@@ -179,7 +192,8 @@ class MeasureIn:
         self.ideal = link.ideal and all(s == MeasureSpec() for s in specs)
         self.inbox = Inbox(Impairment(link, plant_rate_hz, rng))
         self.adcs = [_maybe(profile.converter("adc", s.adc), rng) for s in specs]
-        self.held: list[float] = [s.safe_value * s.volts_per_unit + s.offset_v for s in specs]
+        self.bank = ConverterBank(self.adcs, post=[(1.0 / s.volts_per_unit, s.offset_v) for s in specs])
+        self.held: Sequence[float] = [s.safe_value * s.volts_per_unit + s.offset_v for s in specs]
         self.missing = 0
 
     def __call__(self, tick: int, wire: Sequence[float]) -> list[float]:
@@ -189,13 +203,12 @@ class MeasureIn:
         self.inbox.push(now, wire)
         released = self.inbox.release(now)
         if released:
-            self.held = list(released[-1][1])
+            self.held = released[-1][1]
         else:
             self.missing += 1
             if self.link.on_missing == "safe":
                 self.held = [s.safe_value * s.volts_per_unit + s.offset_v for s in self.specs]
-        sampled = convert_all(self.adcs, self.held)
-        return [(v - s.offset_v) / s.volts_per_unit for v, s in zip(sampled, self.specs)]
+        return self.bank(self.held)  # every tick: the ADC samples (and adds its noise) at the tick
 
 
 class CommandOut:
@@ -210,10 +223,14 @@ class CommandOut:
                      if s.output == "pwm" else None for s in specs]
         self.escs = [Esc(s.esc, s.unit_min, s.unit_max) if s.output == "esc" else None for s in specs]
         self.saturated = 0
+        self.all_dac = all(s.output == "dac" for s in specs)
+        self.bank = ConverterBank(self.dacs, pre=[(s.volts_per_unit, s.offset_v) for s in specs])
 
     def __call__(self, u: Sequence[float]) -> list[float]:
         if self.ideal:
             return list(u)
+        if self.all_dac:
+            return self.bank(u)
         out = []
         for x, s, dac, pwm, esc in zip(u, self.specs, self.dacs, self.pwms, self.escs):
             if dac is not None:
@@ -250,6 +267,8 @@ class CommandIn:
         self.escs = [Esc(s.esc, s.unit_min, s.unit_max) if s.output == "esc" else None for s in specs]
         self.esc_period = [round(plant_rate_hz / s.esc.rate_hz) if s.output == "esc" else 0
                            for s in specs]
+        self.all_dac = all(s.output == "dac" for s in specs)
+        self.bank = ConverterBank(self.adcs, post=[(1.0 / s.volts_per_unit, s.offset_v) for s in specs])
         self._switching = [s.output == "pwm" and s.pwm_mode == "switching" for s in specs]
         self.direct = not any(self._switching) and not any(self.esc_period)
         self.wire: Sequence[float] | None = None  # the frame in force at the end of the last tick
@@ -313,6 +332,17 @@ class CommandIn:
                 self.u = [s.safe_value for s in self.specs]
                 return [(0, list(self.u))]
         changes: dict[int, dict[int, float]] = {0: {}}
+        if self.direct and self.all_dac:  # the usual case: one pass through the plant's ADCs
+            timeline = [(0, self.u)] if arrivals[0][0] > 0 else []
+            for off, values in arrivals:
+                u = self.bank(values)
+                if timeline and timeline[-1][0] == off:
+                    timeline[-1] = (off, u)
+                else:
+                    timeline.append((off, u))
+            self.wire = released[-1][1]
+            self.u = timeline[-1][1]
+            return timeline
         if self.direct:  # every channel reads each arriving frame once, where it lands
             for off, values in arrivals:
                 changes[off] = {i: self._read(i, w) for i, w in enumerate(values)}
@@ -336,4 +366,4 @@ class CommandIn:
         return timeline
 
     def saturations(self) -> int:
-        return sum(c.saturated for c in self.adcs if c)
+        return self.bank.saturations()

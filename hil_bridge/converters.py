@@ -8,6 +8,7 @@ float at a time: a chain of them runs per signal, per tick.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -74,35 +75,51 @@ class Converter:
         self._noise = Normals(rng) if spec.noise_v and rng is not None else None
 
     def __call__(self, v: float) -> float:
-        if self._affine:
-            v = v * self._gain + self._offset
-        if self._noise is not None:
-            v += self._sigma * self._noise.next()
-        code = math.floor((v - self._min) * self._inv_lsb + 0.5)  # round half up, not to even
-        if code < 0 or code > self.top:
-            self.saturated += 1
-            code = 0 if code < 0 else self.top
-        return self._min + code * self.lsb
+        """One value (the chains convert whole frames through a :class:`ConverterBank`)."""
+        return ConverterBank([self])([v])[0]
 
 
-def convert_all(converters: list[Converter | None], values: list[float]) -> list[float]:
-    """Each value through its converter (None: unchanged): one tight loop for a whole frame."""
-    out = []
-    floor = math.floor
-    for c, v in zip(converters, values):
-        if c is None:
-            out.append(v)
-            continue
-        if c._affine:
-            v = v * c._gain + c._offset
-        if c._noise is not None:
-            v += c._sigma * c._noise.next()
-        code = floor((v - c._min) * c._inv_lsb + 0.5)
-        if code < 0 or code > c.top:
-            c.saturated += 1
-            code = 0 if code < 0 else c.top
-        out.append(c._min + code * c.lsb)
-    return out
+class ConverterBank:
+    """One frame's signals, each through its own affine map and converter, in one tight loop.
+
+    Signal i becomes ``(q(v * pre_scale + pre_offset) - post_offset) * post_scale``, where ``q``
+    is converter i (or the identity for None): the conditioning of a chain end (units to volts
+    before a DAC, volts to units after an ADC) folded into the conversion itself.
+    """
+
+    def __init__(self, converters: Sequence[Converter | None],
+                 pre: Sequence[tuple[float, float]] | None = None,
+                 post: Sequence[tuple[float, float]] | None = None) -> None:
+        n = len(converters)
+        self.converters = list(converters)
+        pre = pre or [(1.0, 0.0)] * n
+        post = post or [(1.0, 0.0)] * n
+        self._rows = []
+        for c, (ps, po), (qs, qo) in zip(converters, pre, post):
+            if c is not None and c._affine:  # the converter's gain and offset errors, folded in
+                ps, po = ps * c._gain, po * c._gain + c._offset
+            q = None if c is None else (c._min, c._inv_lsb, c.lsb, c.top, c._sigma, c._noise)
+            self._rows.append((ps, po, qs, qo, q))
+
+    def __call__(self, values: Sequence[float]) -> list[float]:
+        out = []
+        floor = math.floor
+        for i, (v, (ps, po, qs, qo, q)) in enumerate(zip(values, self._rows)):
+            v = v * ps + po
+            if q is not None:
+                mn, inv, lsb, top, sigma, noise = q
+                if noise is not None:
+                    v += sigma * noise.next()
+                code = floor((v - mn) * inv + 0.5)  # round half up, not to even
+                if code < 0 or code > top:
+                    self.converters[i].saturated += 1  # type: ignore[union-attr]
+                    code = 0 if code < 0 else top
+                v = mn + code * lsb
+            out.append((v - qo) * qs)
+        return out
+
+    def saturations(self) -> int:
+        return sum(c.saturated for c in self.converters if c is not None)
 
 
 @dataclass(frozen=True)
