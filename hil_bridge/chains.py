@@ -333,6 +333,8 @@ class CommandIn:
                 return [(0, list(self.u))]
         changes: dict[int, dict[int, float]] = {0: {}}
         if self.direct and self.all_dac:  # the usual case: one pass through the plant's ADCs
+            if not arrivals:
+                return [(0, self.u)]  # held
             timeline = [(0, self.u)] if arrivals[0][0] > 0 else []
             for off, values in arrivals:
                 u = self.bank(values)

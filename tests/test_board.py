@@ -223,9 +223,12 @@ def test_too_many_signals_for_the_board_is_told() -> None:
 def test_a_missing_command_applies_the_safe_value_when_asked() -> None:
     """Every second frame lost (4-state model forced into alternation): those ticks get the
     safe value with on_missing = "safe", and keep the last command with "hold"."""
-    for policy, expected in (("safe", -5.0), ("hold", 2.0)):
+    cases = [(policy, expected, output) for policy, expected in (("safe", -5.0), ("hold", 2.0))
+             for output in ("ideal", "dac")]
+    for policy, expected, output in cases:
         link = ImpairmentSpec(loss="markov4", p14=1.0, on_missing=policy)  # 1 -> 4 (lost) -> 1 -> ...
-        cin = CommandIn([CommandSpec(safe_value=-5.0)], DS1104, link, substeps=4, plant_rate_hz=4000,
+        spec = CommandSpec(output=output, volts_per_unit=1.0, safe_value=-5.0)
+        cin = CommandIn([spec], DS1104, link, substeps=4, plant_rate_hz=4000,
                         initial=[0.0], rng=np.random.default_rng(0))
         seen = []
         for k in range(6):
