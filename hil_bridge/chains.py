@@ -274,7 +274,7 @@ class CommandIn:
         self.wire: Sequence[float] | None = None  # the frame in force at the end of the last tick
         self.u = list(initial)
         self.missing = 0
-        self._pending: Sequence[float] = ()
+        self._pending: Sequence[float] = list(initial)  # held until the first frame arrives
 
     def receive(self, tick: int, wire: Sequence[float]) -> None:
         if self.ideal:

@@ -238,6 +238,15 @@ def test_a_missing_command_applies_the_safe_value_when_asked() -> None:
         assert seen[0::2] == [0.0 if policy == "hold" else -5.0] + [expected] * 2
 
 
+def test_before_the_first_frame_the_initial_input_is_held() -> None:
+    """Realtime: the first answer can miss its deadline; the actuators then keep the plant's
+    initial (safe) input rather than get nothing."""
+    for link in (ImpairmentSpec(), ImpairmentSpec(delay_s=0.01)):
+        cin = CommandIn([CommandSpec(), CommandSpec()], DS1104, link, substeps=2, plant_rate_hz=2000,
+                        initial=[0.0, -1.0], rng=np.random.default_rng(0))
+        assert cin.timeline(0) == [(0, [0.0, -1.0])]
+
+
 def test_the_esc_reads_the_pulse_at_its_own_rate() -> None:
     """A 500 Hz ESC under a 1 kHz loop, 10 kHz sub-steps: a new command is taken only every
     20 sub-steps, so a change sent at an odd tick waits for the next ESC frame."""

@@ -336,3 +336,16 @@ def test_compare_shows_what_the_bench_changed(tmp_path: Path) -> None:
     r = hil("report", str(bench))
     assert r.returncode == 0, r.stderr
     assert (bench / "view.png").stat().st_size > 10_000 and (bench / "delays.png").stat().st_size > 10_000
+
+
+def test_realtime_missed_deadlines_are_held_not_fatal(tmp_path: Path) -> None:
+    """At 10 kHz the loop here cannot meet every 100 us deadline (some answers miss, the first
+    one included); missed ticks are counted and the last command held, and the run completes.
+    Nothing is asserted about speed: a faster machine may miss none."""
+    run = tmp_path / "run"
+    r = hil("run", str(BENCH), "--out", str(run), "--mode", "realtime", "--set", "run.duration_s=0.05",
+            "--set", "run.control_rate_hz=10000", "--set", "plant.rate_hz=10000",
+            "--set", "link.down.delay_s=0.0", "--set", "link.down.jitter_s=0.0")
+    assert r.returncode == 0, r.stderr
+    s = summary(run)
+    assert s["ticks"] == 500 and s["link"]["missed"] == round(s["link"]["miss_rate"] * 500)
