@@ -79,3 +79,48 @@ def test_vtol_lands_where_it_took_off() -> None:
     assert v.reference(0.0)[2] == 0.0
     assert v.reference(5.0)[2] == pytest.approx(1.0)
     assert v.reference(20.0)[2] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_sc_error_decays_with_poles_at_minus_lambda_and_minus_one_over_t() -> None:
+    """A double integrator x'' = u under SC from e0 = 1, e0' = 0: the error follows
+    e(t) = e0 exp(-lambda t) + psi0 / (lambda - 1/T) (exp(-t/T) - exp(-lambda t)), psi0 = lambda e0.
+    Simulated with exact zero-order-hold steps of 0.1 ms, it stays within 1e-3 of that curve
+    (the sample-and-hold error is of order lambda * dt)."""
+    from controller_node.quadrotor_model_based import ScLoop, sc_law
+    g = ScLoop(lambda_1_s=3.0, t_s=0.2)
+    dt, x, v = 1e-4, 1.0, 0.0
+    lam, inv_t = g.lambda_1_s, 1 / g.t_s
+    worst = 0.0
+    at: dict[int, float] = {}
+    for k in range(1, 30001):
+        u = sc_law(g, x, v, 0.0, 0.0, 1.0)
+        x, v = x + v * dt + 0.5 * u * dt * dt, v + u * dt
+        t = k * dt
+        exact = math.exp(-lam * t) + lam / (lam - inv_t) * (math.exp(-inv_t * t) - math.exp(-lam * t))
+        worst = max(worst, abs(x - exact))
+        if k % 10000 == 0:
+            at[k // 10000] = x
+    assert worst < 1e-3
+    # Once the fast pole (-1/T = -5 /s) has died out, ln e falls at the slow one, -lambda = -3 /s
+    # (the fast term still bends it by 0.01 /s between t = 2 and 3 s).
+    assert math.log(at[3] / at[2]) == pytest.approx(-lam, abs=0.02)
+
+
+def test_smc_without_switching_equals_sc_with_k1_one_over_t() -> None:
+    from controller_node.quadrotor_model_based import ScLoop, SmcLoop, sc_law, smc_law
+    rng = __import__("numpy").random.default_rng(5)
+    for _ in range(200):
+        lam, t_s = rng.uniform(0.5, 20.0), rng.uniform(0.02, 2.0)
+        e, de, acc, f, beta = rng.normal(size=5)
+        beta = abs(beta) + 0.1
+        a = smc_law(SmcLoop(lambda_1_s=lam, k1_1_s=1 / t_s, k=0.0), e, de, acc, f, beta)
+        b = sc_law(ScLoop(lambda_1_s=lam, t_s=t_s), e, de, acc, f, beta)
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-12)
+
+
+def test_smc_switching_term_and_boundary_layer() -> None:
+    from controller_node.quadrotor_model_based import SmcLoop, smc_law
+    g = SmcLoop(lambda_1_s=1.0, k1_1_s=0.0, k=2.0)
+    assert smc_law(g, 1e-9, 0.0, 0.0, 0.0, 1.0) == pytest.approx(-2.0, abs=1e-8)  # sign: full k at once
+    layer = SmcLoop(lambda_1_s=1.0, k1_1_s=0.0, k=2.0, boundary=0.1)
+    assert smc_law(layer, 0.05, 0.0, 0.0, 0.0, 1.0) == pytest.approx(-1.0)  # -k s / Phi, s = 0.05

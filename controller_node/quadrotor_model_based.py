@@ -1,0 +1,175 @@
+"""Model-based cascades for the quadrotor: synergetic control (SC) and sliding-mode control (SMC).
+
+Each of the six loops is a subsystem ``x'' = f + beta u`` with ``e = x - x_d`` (the reference's
+section 1). The position loops (x, y, z) give the accelerations the thrust must produce; the
+inverse kinematics of the PID cascade turn them into U1 and the roll/pitch references; the
+attitude loops (phi, theta, psi) give U2, U3, U4. The controller uses its own nominal model
+(``[controller.vehicle]``); the rotor imbalance Wr, which it cannot measure, is left out of f.
+
+- SC: macro-variable ``psi = lambda e + e'``; imposing ``T psi' + psi = 0`` gives
+  ``u = (x_d'' - f - lambda e' - psi / T) / beta`` (checked: then ``e'' + (lambda + 1/T) e' +
+  (lambda / T) e = 0``, poles at -lambda and -1/T, as the reference says).
+- SMC: ``s = lambda e + e'`` with the exponential reaching law ``s' = -k1 s - k sign(s)``:
+  ``u = (x_d'' - f - lambda e' - k1 s - k sign(s)) / beta``; with ``boundary`` > 0, sign(s) is
+  replaced by sat(s / boundary). The reference writes only the k sign(s) term; the k1 s term is
+  the usual exponential reaching law, and with k = 0 makes SMC equal to SC with T = 1/k1.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from controller_node.quadrotor_pid import (
+    QUAD_COMMAND,
+    QUAD_MEASUREMENT,
+    QuadrotorNominal,
+    attitude_references,
+    wrap_angle,
+)
+from controller_node.trajectories import POSE_REFERENCE, POSE_TRAJECTORIES
+from hil_bridge.interfaces import ConfigTypes
+from hil_bridge.signals import SignalTable
+
+POS = {"min_exclusive": 0.0}
+
+
+@dataclass(frozen=True)
+class ScLoop:
+    lambda_1_s: float = field(default=1.0, metadata=POS)
+    t_s: float = field(default=0.5, metadata=POS)
+    """T of the invariant manifold T psi' + psi = 0: the macro-variable decays as exp(-t/T)."""
+
+
+def sc_law(g: ScLoop, e: float, e_dot: float, xd_ddot: float, f: float, beta: float) -> float:
+    psi = g.lambda_1_s * e + e_dot
+    return (xd_ddot - f - g.lambda_1_s * e_dot - psi / g.t_s) / beta
+
+
+@dataclass(frozen=True)
+class SmcLoop:
+    lambda_1_s: float = field(default=1.0, metadata=POS)
+    k1_1_s: float = field(default=2.0, metadata={"min": 0.0})
+    """Proportional reaching gain."""
+    k: float = field(default=0.5, metadata={"min": 0.0})
+    """Switching gain, in the loop's acceleration units (m/s^2 or rad/s^2)."""
+    boundary: float = field(default=0.0, metadata={"min": 0.0})
+    """Boundary layer Phi of sat(s / Phi); 0 switches with sign(s), which chatters."""
+
+
+def smc_law(g: SmcLoop, e: float, e_dot: float, xd_ddot: float, f: float, beta: float) -> float:
+    s = g.lambda_1_s * e + e_dot
+    if g.boundary > 0.0:
+        switch = min(max(s / g.boundary, -1.0), 1.0)
+    else:
+        switch = 1.0 if s > 0.0 else -1.0 if s < 0.0 else 0.0
+    return (xd_ddot - f - g.lambda_1_s * e_dot - g.k1_1_s * s - g.k * switch) / beta
+
+
+@dataclass(frozen=True)
+class AeroNominal:
+    """The controller's nominal friction and drag (the reference's values)."""
+
+    rotor_inertia_kg_m2: float = 2.8385e-5
+    rot_friction_x_n_m_s2: float = 5.5670e-4
+    rot_friction_y_n_m_s2: float = 5.5670e-4
+    rot_friction_z_n_m_s2: float = 6.3540e-4
+    trans_drag_x_n_s_m: float = 5.5670e-4
+    trans_drag_y_n_s_m: float = 5.5670e-4
+    trans_drag_z_n_s_m: float = 6.3540e-4
+
+
+class _Cascade:
+    """The shared structure; subclasses choose the per-loop law."""
+
+    inputs: ClassVar[SignalTable] = QUAD_MEASUREMENT
+    outputs: ClassVar[SignalTable] = QUAD_COMMAND
+    references: ClassVar[SignalTable] = POSE_REFERENCE
+    loop_type: ClassVar[type]
+
+    @classmethod
+    def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
+        return {"params": cls.params_type, "vehicle": QuadrotorNominal, "aero": AeroNominal,
+                "trajectory": POSE_TRAJECTORIES}
+
+    params_type: ClassVar[type]
+
+    def __init__(self, parts: Mapping[str, Any], dt_s: float, rng: np.random.Generator) -> None:
+        self.p = parts["params"]
+        v: QuadrotorNominal = parts["vehicle"]
+        a: AeroNominal = parts["aero"]
+        self.vehicle, self.trajectory = v, parts["trajectory"]
+        ix, iy, iz = v.inertia_x_kg_m2, v.inertia_y_kg_m2, v.inertia_z_kg_m2
+        m = v.mass_kg
+        self.a = ((iy - iz) / ix, -a.rot_friction_x_n_m_s2 / ix,   # a1, a2
+                  (iz - ix) / iy, -a.rot_friction_y_n_m_s2 / iy,   # a4, a5
+                  (ix - iy) / iz, -a.rot_friction_z_n_m_s2 / iz,   # a7, a8
+                  -a.trans_drag_x_n_s_m / m, -a.trans_drag_y_n_s_m / m, -a.trans_drag_z_n_s_m / m)
+        self.b = (v.arm_length_m / ix, v.arm_length_m / iy, 1.0 / iz)
+
+    def initial_state(self) -> tuple[()]:
+        return ()
+
+    def reference(self, t: float) -> list[float]:
+        ref: list[float] = self.trajectory.reference(t)
+        return ref
+
+    def step(self, state: tuple[()], y: Sequence[float], ref: Sequence[float],
+             t: float) -> tuple[tuple[()], list[float]]:
+        p, law = self.p, self.law
+        a1, a2, a4, a5, a7, a8, a9, a10, a11 = self.a
+        b1, b2, b3 = self.b
+        vx, vy, vz, dphi, dth, dpsi = y[6], y[7], y[8], y[9], y[10], y[11]
+        ux = law(p.x, y[0] - ref[0], vx - ref[4], ref[8], a9 * vx, 1.0)
+        uy = law(p.y, y[1] - ref[1], vy - ref[5], ref[9], a10 * vy, 1.0)
+        uz = law(p.z, y[2] - ref[2], vz - ref[6], ref[10], a11 * vz, 1.0)
+        u1, phi_d, th_d = attitude_references(self.vehicle.mass_kg, ux, uy, uz, ref[3],
+                                              self.vehicle.max_tilt_rad)
+        u2 = law(p.phi, y[3] - phi_d, dphi, 0.0, a1 * dth * dpsi + a2 * dphi * dphi, b1)
+        u3 = law(p.theta, y[4] - th_d, dth, 0.0, a4 * dphi * dpsi + a5 * dth * dth, b2)
+        u4 = law(p.psi, wrap_angle(y[5] - ref[3]), dpsi - ref[7], ref[11],
+                 a7 * dphi * dth + a8 * dpsi * dpsi, b3)
+        return state, [min(u1, self.vehicle.max_thrust_n), u2, u3, u4]
+
+    law: Any
+
+
+@dataclass(frozen=True)
+class ScCascadeParams:
+    """(lambda, T) per loop: poles at -lambda and -1/T. Attitude about five times faster than
+    position, and slower than the 20 ms rotors (pole at -50 /s)."""
+
+    x: ScLoop = ScLoop(lambda_1_s=1.5, t_s=0.5)
+    y: ScLoop = ScLoop(lambda_1_s=1.5, t_s=0.5)
+    z: ScLoop = ScLoop(lambda_1_s=2.0, t_s=0.5)
+    phi: ScLoop = ScLoop(lambda_1_s=10.0, t_s=0.08)
+    theta: ScLoop = ScLoop(lambda_1_s=10.0, t_s=0.08)
+    psi: ScLoop = ScLoop(lambda_1_s=5.0, t_s=0.2)
+
+
+@dataclass(frozen=True)
+class SmcCascadeParams:
+    """lambda as for SC, k1 = 1/T of SC, plus a switching term k sign(s)."""
+
+    x: SmcLoop = SmcLoop(lambda_1_s=1.5, k1_1_s=2.0, k=0.2)
+    y: SmcLoop = SmcLoop(lambda_1_s=1.5, k1_1_s=2.0, k=0.2)
+    z: SmcLoop = SmcLoop(lambda_1_s=2.0, k1_1_s=2.0, k=0.2)
+    phi: SmcLoop = SmcLoop(lambda_1_s=10.0, k1_1_s=12.5, k=2.0)
+    theta: SmcLoop = SmcLoop(lambda_1_s=10.0, k1_1_s=12.5, k=2.0)
+    psi: SmcLoop = SmcLoop(lambda_1_s=5.0, k1_1_s=5.0, k=1.0)
+
+
+class QuadrotorScCascade(_Cascade):
+    params_type = ScCascadeParams
+    law = staticmethod(sc_law)
+
+
+class QuadrotorSmcCascade(_Cascade):
+    params_type = SmcCascadeParams
+    law = staticmethod(smc_law)
+
+
+
