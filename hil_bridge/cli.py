@@ -116,6 +116,23 @@ def cmd_report(args: argparse.Namespace) -> int:
     return int(Exit.OK)
 
 
+def cmd_tune(args: argparse.Namespace) -> int:
+    from hil_bridge.tune import tune
+    cfg = _load(args)
+    if not cfg.tune.variables:
+        raise config.ConfigError(args.config, "tune.variables", "expected at least one decision "
+                                 'variable, e.g. "controller.params.x.t_s" = [0.05, 2.0]')
+    try:
+        tuned, history, cost = tune(cfg, Path(args.config), args.method)
+    except KeyboardInterrupt:
+        from hil_bridge.tune import tuned_paths
+        tuned, history = tuned_paths(Path(args.config))
+        print(f"hil tune: interrupted; the best result so far is in {tuned}", file=sys.stderr)
+        return int(Exit.INTERRUPTED)
+    print(f"best cost {cost:.6g}\ntuned config: {tuned}\ncost history: {history}")
+    return int(Exit.OK)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from hil_bridge.bench import main as bench_main
     return bench_main(quick=args.quick)
@@ -166,6 +183,11 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="print a run's summary and write its PNG plots")
     p.add_argument("run")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("tune", help="tune [tune.variables] by PSO (or DE) on offline runs")
+    _with_config(p)
+    p.add_argument("--method", choices=("pso", "de"), help="override tune.method")
+    p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("bench", help="measure the loop, the link and real-time pacing")
     p.add_argument("--quick", action="store_true", help="short runs (a smoke check of the benchmark)")

@@ -71,6 +71,36 @@ class LinkSection:
     """Impairments of the controller -> plant direction (commands)."""
 
 
+COSTS = ("itae", "ise", "iae")
+
+
+@dataclass(frozen=True)
+class TuneSection:
+    """``hil tune``: decision variables (any numeric config key, with bounds) and the cost."""
+
+    variables: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    cost: str = field(default="itae", metadata={"choices": COSTS})
+    axes: tuple[str, ...] = ("x", "y", "z", "psi")
+    """The tracked axes whose cost is summed."""
+    chattering_weight: float = field(default=0.0, metadata={"min": 0.0})
+    """Penalty: weight times the mean chattering index of the commands."""
+    overshoot_weight: float = field(default=0.0, metadata={"min": 0.0})
+    """Penalty: weight times the largest step overshoot (%) of the axes."""
+    method: str = field(default="pso", metadata={"choices": ("pso", "de")})
+    particles: int = field(default=20, metadata={"min": 2})
+    iterations: int = field(default=30, metadata={"min": 1})
+    seed: int = field(default=0, metadata={"min": 0})
+    inertia_start: float = field(default=0.9, metadata={"min": 0.0})
+    inertia_end: float = field(default=0.4, metadata={"min": 0.0})
+    c1: float = field(default=1.5, metadata={"min": 0.0})
+    c2: float = field(default=1.5, metadata={"min": 0.0})
+    constriction: bool = False
+    """Use Clerc's constriction form (chi = 0.7298, c1 = c2 = 1.49618) instead of the schedule."""
+    velocity_limit: float = field(default=0.2, metadata={"min_exclusive": 0.0, "max": 1.0})
+    """Largest speed per iteration, as a fraction of each variable's range."""
+    workers: int = field(default=2, metadata={"min": 1})
+
+
 @dataclass(frozen=True)
 class BoardSection:
     profile: str = "ideal"
@@ -129,6 +159,7 @@ class Config:
     command: Mapping[str, CommandSpec]
     """The chain of each plant input, in the order of the plant's inputs."""
     warnings: tuple[str, ...]
+    tune: TuneSection
     resolved: Mapping[str, Any]
     """The whole configuration with every default filled in, as plain TOML-able values."""
 
@@ -287,7 +318,7 @@ def _section(raw: Mapping[str, Any], name: str, src: str) -> dict[str, Any]:
 
 def from_dict(raw: Mapping[str, Any], src: str) -> Config:
     """A checked :class:`Config` from a parsed TOML document."""
-    sections = ("run", "link", "plant", "controller", "board", "measure", "command")
+    sections = ("run", "link", "plant", "controller", "board", "measure", "command", "tune")
     for key in raw:
         if key not in sections:
             raise ConfigError(src, key, f"unknown section (expected one of {', '.join(sections)})")
@@ -344,7 +375,46 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         flat = {k: v for k, v in _plain(section).items() if k != "parts"}
         resolved[name] = {**flat, **_plain(section.parts)}
     warnings = _channel_warnings(measure, command, profile) if board.warn_channels else ()
-    return Config(src, run, link, plant, controller, board, profile, measure, command, warnings, resolved)
+    tune = _tune(raw, resolved, src)
+    if tune.variables:
+        resolved["tune"] = {**_plain(tune), "variables": {k: list(v) for k, v in tune.variables.items()}}
+    return Config(src, run, link, plant, controller, board, profile, measure, command, warnings, tune,
+                  resolved)
+
+
+def lookup(tree: Mapping[str, Any], key: str) -> Any:
+    """The value at dotted ``key`` of a plain config tree; KeyError if there is none."""
+    node: Any = tree
+    for part in key.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            raise KeyError(key)
+        node = node[part]
+    return node
+
+
+def _tune(raw: Mapping[str, Any], resolved: Mapping[str, Any], src: str) -> TuneSection:
+    table = dict(_section(raw, "tune", src))
+    variables = table.pop("variables", {})
+    if not isinstance(variables, dict):
+        raise ConfigError(src, "tune.variables",
+                          f"expected a table of KEY = [min, max], got {variables!r}")
+    tune = build(TuneSection, table, "tune", src)
+    checked: dict[str, tuple[float, float]] = {}
+    for key, bounds in variables.items():
+        where = f'tune.variables."{key}"'
+        try:
+            value = lookup(resolved, key)
+        except KeyError:
+            raise ConfigError(src, where, "expected the dotted key of a value in this config; "
+                              "it names none") from None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(src, where, f"expected a numeric config value, but {key} is {value!r}")
+        lo, hi = _coerce(bounds, tuple[float, float], where, src)
+        if not lo < hi:
+            raise ConfigError(src, where, f"expected bounds [min, max] with min < max, got [{lo}, {hi}]")
+        checked[key] = (lo, hi)
+    tuned: TuneSection = dataclasses.replace(tune, variables=types.MappingProxyType(checked))
+    return tuned
 
 
 def _chains(raw: Mapping[str, Any], name: str, cls: type, signals: tuple[str, ...],

@@ -1,0 +1,237 @@
+"""Tuning: particle swarm optimisation (and scipy's differential evolution as a baseline) of any
+config values, on offline runs.
+
+The PSO is a general tool (:func:`pso` minimises any batch cost over a box). ``hil tune`` uses
+it on the cost the config's ``[tune]`` section names: the sum over ``axes`` of ITAE, ISE or IAE
+of the tracking error, plus penalties. A swarm is evaluated at once, particles spread over a
+process pool. A run that diverges costs :data:`DIVERGED_COST`.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import math
+import multiprocessing
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from hil_bridge import config, metrics
+from hil_bridge.config import Config, TuneSection
+from hil_bridge.runtime import ControllerCore, Diverged, PlantCore
+
+DIVERGED_COST = 1e12
+
+
+@dataclass(frozen=True)
+class PsoResult:
+    best_x: np.ndarray
+    best_cost: float
+    history: list[float]
+    """The best cost after each iteration (index 0: the initial swarm)."""
+    evaluations: int
+
+
+def pso(cost: Callable[[np.ndarray], np.ndarray], lo: Sequence[float], hi: Sequence[float],
+        particles: int, iterations: int, rng: np.random.Generator, *,
+        inertia: tuple[float, float] = (0.9, 0.4), c1: float = 1.5, c2: float = 1.5,
+        constriction: bool = False, velocity_limit: float = 0.2,
+        on_iteration: Callable[[int, np.ndarray, float], None] | None = None) -> PsoResult:
+    """Minimise ``cost`` (a batch of positions, shape (particles, n) -> costs) inside [lo, hi].
+
+    ``v <- w v + c1 r1 (pbest - x) + c2 r2 (gbest - x)``, ``x <- x + v``, with w falling
+    linearly from ``inertia[0]`` to ``inertia[1]`` (or the constriction form chi = 0.7298,
+    c1 = c2 = 1.49618), speeds clamped to ``velocity_limit`` of each range, positions clipped to
+    the box (a coordinate that hits a bound stops there).
+    """
+    lo_a, hi_a = np.asarray(lo, float), np.asarray(hi, float)
+    span = hi_a - lo_a
+    vmax = velocity_limit * span
+    x = lo_a + rng.random((particles, lo_a.size)) * span
+    v = (rng.random(x.shape) * 2 - 1) * vmax
+    f = np.asarray(cost(x), float)
+    pbest, pbest_f = x.copy(), f.copy()
+    g = int(np.argmin(f))
+    history = [float(f[g])]
+    if on_iteration:
+        on_iteration(0, pbest[g], float(pbest_f[g]))
+    for it in range(1, iterations + 1):
+        r1, r2 = rng.random(x.shape), rng.random(x.shape)
+        if constriction:
+            v = 0.7298 * (v + 1.49618 * r1 * (pbest - x) + 1.49618 * r2 * (pbest[g] - x))
+        else:
+            w = inertia[0] + (inertia[1] - inertia[0]) * (it - 1) / max(1, iterations - 1)
+            v = w * v + c1 * r1 * (pbest - x) + c2 * r2 * (pbest[g] - x)
+        v = np.clip(v, -vmax, vmax)
+        x = x + v
+        hit = (x < lo_a) | (x > hi_a)
+        x = np.clip(x, lo_a, hi_a)
+        v[hit] = 0.0
+        f = np.asarray(cost(x), float)
+        better = f < pbest_f
+        pbest[better], pbest_f[better] = x[better], f[better]
+        g = int(np.argmin(pbest_f))
+        history.append(float(pbest_f[g]))
+        if on_iteration:
+            on_iteration(it, pbest[g], float(pbest_f[g]))
+    return PsoResult(pbest[g].copy(), float(pbest_f[g]), history, particles * (iterations + 1))
+
+
+# ---------------------------------------------------------------------------------------------
+# The cost of one configuration: an offline run without records
+
+
+def run_cost(cfg: Config, tune: TuneSection) -> float:
+    """The tuning cost of ``cfg``: sum over the axes of the error integral, plus penalties."""
+    plant, ctrl = PlantCore(cfg), ControllerCore(cfg)
+    refs = ctrl.law.references.names
+    axes = [(a, plant.model.state.index(a), refs.index(f"{a}_ref")) for a in tune.axes]
+    n = cfg.run.ticks
+    truth = np.empty((n, len(axes)))
+    ref = np.empty((n, len(axes)))
+    commands = np.empty((n, len(ctrl.law.outputs)))
+    x = plant.model.initial_state()
+    try:
+        for k in range(n):
+            wire_u, row = ctrl.step(k, plant.outbound(x, k))
+            plant.inbound(k, wire_u)
+            timeline = plant.timeline(k)
+            r = row[3 + len(ctrl.law.inputs):]
+            for j, (_, si, ri) in enumerate(axes):
+                truth[k, j], ref[k, j] = x[si], r[ri]
+            commands[k] = row[-len(ctrl.law.outputs):]
+            x = plant.advance(x, timeline, k)
+    except Diverged:
+        return DIVERGED_COST
+    t = np.arange(n) / cfg.run.control_rate_hz
+    total = 0.0
+    overshoot = 0.0
+    for j, _ in enumerate(axes):
+        m = metrics.tracking(t, ref[:, j], truth[:, j])
+        total += float(m[tune.cost] or 0.0)
+        overshoot = max(overshoot, float(m["overshoot_pct"] or 0.0))
+    if tune.chattering_weight:
+        chat = np.mean([metrics.effort(t, commands[:, i])["chattering"] for i in range(commands.shape[1])])
+        total += tune.chattering_weight * float(chat)
+    if tune.overshoot_weight:
+        total += tune.overshoot_weight * overshoot
+    return total if math.isfinite(total) else DIVERGED_COST
+
+
+def with_values(resolved: dict[str, Any], keys: Sequence[str], values: Sequence[float], src: str) -> Config:
+    """The configuration ``resolved`` with ``keys`` set to ``values``."""
+    tree = copy.deepcopy(resolved)
+    for key, value in zip(keys, values):
+        node = tree
+        *path, last = key.split(".")
+        for part in path:
+            node = node[part]
+        node[last] = float(value)
+    return config.from_dict(tree, src)
+
+
+def _evaluate(job: tuple[dict[str, Any], list[str], list[float], str]) -> float:
+    resolved, keys, values, src = job
+    cfg = with_values(resolved, keys, values, src)
+    return run_cost(cfg, cfg.tune)
+
+
+class SwarmEvaluator:
+    """Costs of a whole swarm at once, over a process pool (or in this process with 1 worker)."""
+
+    def __init__(self, cfg: Config, workers: int) -> None:
+        self.resolved = dict(copy.deepcopy(dict(cfg.resolved)))
+        self.keys = list(cfg.tune.variables)
+        self.src = cfg.source
+        self.workers = workers
+        self.pool = multiprocessing.get_context("fork").Pool(workers) if workers > 1 else None
+        self.evaluations = 0
+
+    def __call__(self, xs: np.ndarray) -> np.ndarray:
+        jobs = [(self.resolved, self.keys, [float(v) for v in x], self.src) for x in np.atleast_2d(xs)]
+        self.evaluations += len(jobs)
+        costs = self.pool.map(_evaluate, jobs) if self.pool else [_evaluate(j) for j in jobs]
+        return np.asarray(costs)
+
+    def close(self) -> None:
+        if self.pool:
+            self.pool.terminate()
+            self.pool.join()
+
+
+def tuned_paths(config_path: Path) -> tuple[Path, Path]:
+    stem = config_path.with_suffix("")
+    return Path(f"{stem}-tuned.toml"), Path(f"{stem}-tuned-history.csv")
+
+
+def write_result(cfg: Config, config_path: Path, keys: Sequence[str], best: Sequence[float], cost: float,
+                 history: list[float], method: str) -> tuple[Path, Path]:
+    out_cfg, out_hist = tuned_paths(config_path)
+    tuned = with_values(dict(cfg.resolved), keys, best, cfg.source)
+    body = dict(copy.deepcopy(dict(tuned.resolved)))
+    body["run"]["name"] = f"{cfg.run.name}-tuned"
+    header = (f"# Tuned by `hil tune {config_path}` ({method}, seed {cfg.tune.seed}): cost {cost:.6g}\n"
+              f"# after {len(history) - 1} iterations; history in {out_hist.name}.\n")
+    out_cfg.write_text(header + tomli_w.dumps(body))
+    with open(out_hist, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["iteration", "best_cost"])
+        w.writerows(enumerate(history))
+    return out_cfg, out_hist
+
+
+def tune(cfg: Config, config_path: Path, method: str | None = None,
+         quiet: bool = False) -> tuple[Path, Path, float]:
+    """Tune ``cfg``'s variables; writes the tuned config and the cost history after every
+    iteration, so an interrupted run keeps its best result so far."""
+    t = cfg.tune
+    method = method or t.method
+    keys = list(t.variables)
+    lo = [t.variables[k][0] for k in keys]
+    hi = [t.variables[k][1] for k in keys]
+    rng = np.random.default_rng(t.seed)
+    evaluator = SwarmEvaluator(cfg, t.workers)
+    history: list[float] = []
+    started = time.perf_counter()
+    paths: tuple[Path, Path] = tuned_paths(config_path)
+    best_cost = math.inf
+
+    def progress(it: int, best: np.ndarray, cost: float) -> None:
+        nonlocal paths, best_cost
+        history.append(cost)
+        best_cost = cost
+        paths = write_result(cfg, config_path, keys, list(best), cost, history, method)
+        if not quiet:
+            done = int(30 * it / t.iterations)
+            print(f"\r{method} [{'#' * done}{'.' * (30 - done)}] {it}/{t.iterations}  best {cost:.6g}  "
+                  f"{time.perf_counter() - started:.0f} s", end="", file=sys.stderr, flush=True)
+
+    try:
+        if method == "pso":
+            pso(evaluator, lo, hi, t.particles, t.iterations, rng, inertia=(t.inertia_start, t.inertia_end),
+                c1=t.c1, c2=t.c2, constriction=t.constriction, velocity_limit=t.velocity_limit,
+                on_iteration=progress)
+        else:
+            from scipy.optimize import differential_evolution
+            it_count = [0]
+
+            def callback(intermediate_result: Any) -> None:
+                progress(it_count[0], intermediate_result.x, float(intermediate_result.fun))
+                it_count[0] += 1
+
+            differential_evolution(lambda x: float(evaluator(np.asarray([x]))[0]), list(zip(lo, hi)),
+                                   maxiter=t.iterations, popsize=max(1, math.ceil(t.particles / len(keys))),
+                                   seed=t.seed, polish=False, updating="deferred", callback=callback,
+                                   workers=lambda f, xs: list(evaluator(np.asarray(list(xs)))), init="random")
+    finally:
+        evaluator.close()
+        if not quiet:
+            print(file=sys.stderr)
+    return paths[0], paths[1], best_cost

@@ -1,0 +1,110 @@
+"""The tuner: PSO on standard test functions, reproducibility, input checks, a real tuning."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import CONFIGS, hil
+from hil_bridge import config
+from hil_bridge.config import ConfigError
+from hil_bridge.tune import pso, run_cost
+
+SC = CONFIGS / "quadrotor-sc.toml"
+
+
+def sphere(x: np.ndarray) -> np.ndarray:
+    return np.sum(x**2, axis=1)
+
+
+def rosenbrock(x: np.ndarray) -> np.ndarray:
+    return 100.0 * (x[:, 1] - x[:, 0] ** 2) ** 2 + (1.0 - x[:, 0]) ** 2
+
+
+@pytest.mark.parametrize("constriction", [False, True])
+def test_pso_finds_the_minimum_of_the_sphere(constriction: bool) -> None:
+    r = pso(sphere, [-5.0] * 4, [5.0] * 4, 20, 100, np.random.default_rng(1), constriction=constriction)
+    assert np.abs(r.best_x).max() < 1e-3 and r.best_cost < 1e-6
+    assert r.history == sorted(r.history, reverse=True)  # the best never gets worse
+    assert r.evaluations == 20 * 101
+
+
+def test_pso_finds_the_rosenbrock_valley_floor() -> None:
+    """Rosenbrock in 2-D: the minimum (1, 1) lies in a long curved valley; within 1e-2."""
+    r = pso(rosenbrock, [-2.0, -1.0], [2.0, 3.0], 30, 200, np.random.default_rng(2))
+    assert r.best_x == pytest.approx([1.0, 1.0], abs=1e-2)
+
+
+def test_pso_is_reproducible_with_a_seed_and_differs_without_it() -> None:
+    a = pso(rosenbrock, [-2.0, -1.0], [2.0, 3.0], 10, 20, np.random.default_rng(7))
+    b = pso(rosenbrock, [-2.0, -1.0], [2.0, 3.0], 10, 20, np.random.default_rng(7))
+    c = pso(rosenbrock, [-2.0, -1.0], [2.0, 3.0], 10, 20, np.random.default_rng(8))
+    assert np.array_equal(a.best_x, b.best_x) and a.history == b.history
+    assert not np.array_equal(a.best_x, c.best_x)
+
+
+def test_pso_stays_inside_its_bounds() -> None:
+    seen: list[np.ndarray] = []
+
+    def cost(x: np.ndarray) -> np.ndarray:
+        seen.append(x.copy())
+        return -x[:, 0]  # pushes against the upper bound
+
+    pso(cost, [0.0, 0.0], [1.0, 2.0], 8, 30, np.random.default_rng(3))
+    allx = np.concatenate(seen)
+    assert allx.min() >= 0.0 and allx[:, 0].max() <= 1.0 and allx[:, 1].max() <= 2.0
+    assert allx[:, 0].max() == 1.0
+
+
+BAD = {
+    "min > max": ('tune.variables={"controller.params.x.t_s" = [2.0, 0.1]}', "min < max"),
+    "no such key": ('tune.variables={"controller.params.x.tau_s" = [0.1, 2.0]}', "names none"),
+    "not numeric": ('tune.variables={"controller.law" = [0.1, 2.0]}', "numeric config value"),
+    "unknown cost": ('tune.cost="itse"', "itae, ise, iae"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_tuner_input_is_refused_before_any_run(case: str) -> None:
+    override, fragment = BAD[case]
+    with pytest.raises(ConfigError) as info:
+        config.load(SC, [override])
+    assert fragment in info.value.expected and info.value.key.startswith("tune.")
+
+
+def test_hil_tune_without_variables_is_refused() -> None:
+    r = hil("tune", str(SC))
+    assert r.returncode == 2 and "tune.variables" in r.stderr
+
+
+def test_a_tuned_sc_flies_the_helix_with_smaller_itae(tmp_path: Path) -> None:
+    """A small PSO (6 particles, 4 iterations) over the position loops' (lambda, T) on a 5 s
+    helix: the tuned config's ITAE is below the untuned one's, and the written config holds it."""
+    cfg_path = tmp_path / "sc.toml"
+    cfg_path.write_text(SC.read_text().replace("duration_s = 20.0", "duration_s = 5.0") + """
+[tune]
+particles = 6
+iterations = 4
+seed = 3
+
+[tune.variables]
+"controller.params.x.lambda_1_s" = [0.5, 6.0]
+"controller.params.x.t_s" = [0.05, 2.0]
+"controller.params.y.lambda_1_s" = [0.5, 6.0]
+"controller.params.y.t_s" = [0.05, 2.0]
+""")
+    r = hil("tune", str(cfg_path))
+    assert r.returncode == 0, r.stderr
+    tuned = tmp_path / "sc-tuned.toml"
+    before = run_cost(config.load(cfg_path), config.load(cfg_path).tune)
+    after = run_cost(config.load(tuned), config.load(tuned).tune)
+    assert after < before
+    best = float(re.search(r"best cost ([0-9.e+-]+)", r.stdout).group(1))  # type: ignore[union-attr]
+    assert after == pytest.approx(best, rel=1e-5)
+    history = np.loadtxt(tmp_path / "sc-tuned-history.csv", delimiter=",", skiprows=1)
+    assert history.shape == (5, 2) and history[-1, 1] == pytest.approx(after, rel=1e-5)
+    de = hil("tune", str(cfg_path), "--method", "de", "--set", "tune.iterations=2")
+    assert de.returncode == 0, de.stderr
