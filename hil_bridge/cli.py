@@ -133,6 +133,19 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return int(Exit.OK)
 
 
+def cmd_table(args: argparse.Namespace) -> int:
+    from hil_bridge.table import default_out, table
+    paths = [Path(c) for c in args.configs]
+    for p in paths:  # every config checked before anything runs
+        config.load(p, args.set)
+    if args.with_bench:
+        config.load(args.with_bench)
+    for line in table(paths, args.set, Path(args.with_bench) if args.with_bench else None, args.hil,
+                      Path(args.out) if args.out else default_out()):
+        print(line)
+    return int(Exit.OK)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from hil_bridge.bench import main as bench_main
     return bench_main(quick=args.quick)
@@ -188,6 +201,15 @@ def parser() -> argparse.ArgumentParser:
     _with_config(p)
     p.add_argument("--method", choices=("pso", "de"), help="override tune.method")
     p.set_defaults(func=cmd_tune)
+
+    p = sub.add_parser("table", help="run several configs and print one comparison table")
+    p.add_argument("configs", nargs="+", help="TOML files to compare on their scenarios")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="applied to every config")
+    p.add_argument("--with-bench", metavar="FILE", help="also run each over FILE's board, chains and "
+                   "link (e.g. configs/quadrotor-pid-ds1104.toml)")
+    p.add_argument("--hil", action="store_true", help="run each over two processes instead of offline")
+    p.add_argument("--out", help="folder for the runs and the table (default runs/table-TIMESTAMP)")
+    p.set_defaults(func=cmd_table)
 
     p = sub.add_parser("bench", help="measure the loop, the link and real-time pacing")
     p.add_argument("--quick", action="store_true", help="short runs (a smoke check of the benchmark)")

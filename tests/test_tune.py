@@ -108,3 +108,21 @@ seed = 3
     assert history.shape == (5, 2) and history[-1, 1] == pytest.approx(after, rel=1e-5)
     de = hil("tune", str(cfg_path), "--method", "de", "--set", "tune.iterations=2")
     assert de.returncode == 0, de.stderr
+
+
+def test_hil_table_compares_laws_offline_and_over_the_bench(tmp_path: Path) -> None:
+    import csv
+    out = tmp_path / "table"
+    configs = [str(CONFIGS / f"quadrotor-{law}.toml") for law in ("pid", "smc", "sc")]
+    r = hil("table", *configs, "--with-bench", str(CONFIGS / "quadrotor-pid-ds1104.toml"),
+            "--set", "run.duration_s=2.0", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader(open(out / "table.csv")))
+    assert len(rows) == 3 * 2 * 4  # configs x (ideal, bench) x axes
+    chat = {(row["config"], row["setting"]): float(row["chattering"]) for row in rows}
+    # Sign-switching SMC chatters: its commands vary far more than SC's, ideal or over the bench.
+    assert chat[("quadrotor-smc", "ideal")] > 10 * chat[("quadrotor-sc", "ideal")]
+    # The bench's quantisation noise shows in every law's commands.
+    assert all(chat[(c, "bench")] > chat[(c, "ideal")] for c in ("quadrotor-pid", "quadrotor-sc"))
+    assert (out / "table.md").read_text().startswith("| config | setting | axis |")
+    assert (out / "errors-overlay.png").stat().st_size > 10_000

@@ -1,0 +1,126 @@
+"""``hil table``: several configurations on the same scenario, one comparison table.
+
+Each configuration runs offline (or over two processes with ``hil run`` semantics); with
+``--with-bench FILE`` each also runs with FILE's board, chains and link impairments, so one
+bench description serves every law. Writes ``table.csv``, ``table.md`` and overlaid error plots.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+from hil_bridge import config
+from hil_bridge.records import load_record
+from hil_bridge.runtime import simulate
+from hil_bridge.summary import summarize
+
+BENCH_SECTIONS = ("board", "measure", "command")
+METRICS = ("rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error", "iae", "ise", "itae")
+
+
+def with_bench(cfg: config.Config, bench_file: Path) -> config.Config:
+    """``cfg`` with the board, chains and link impairments of ``bench_file``."""
+    bench = tomllib.loads(bench_file.read_text())
+    tree = copy.deepcopy(dict(cfg.resolved))
+    for section in BENCH_SECTIONS:
+        tree.pop(section, None)
+        if section in bench:
+            tree[section] = bench[section]
+    for direction in ("up", "down"):
+        tree["link"].pop(direction, None)
+        if direction in bench.get("link", {}):
+            tree["link"][direction] = bench["link"][direction]
+    if "rate_hz" in bench.get("plant", {}):  # the bench's sub-step resolution goes with it
+        tree["plant"]["rate_hz"] = bench["plant"]["rate_hz"]
+    tree["board"] = {**tree.get("board", {}), "warn_channels": False}
+    return config.from_dict(tree, f"{cfg.source} + {bench_file}")
+
+
+def _run(cfg: config.Config, out: Path, hil: bool) -> dict[str, Any]:
+    out.mkdir(parents=True)
+    if hil:
+        from hil_bridge.launcher import launch
+        launch(cfg, out, verbose=False)
+        s: dict[str, Any] = __import__("json").loads((out / "summary.json").read_text())
+        return s
+    from hil_bridge.launcher import write_config
+    write_config(cfg, out)
+    simulate(cfg, out)
+    return summarize(out, "offline", cfg.run.control_rate_hz, cfg.run.name, cfg.hash)
+
+
+def table(paths: list[Path], overrides: list[str], bench: Path | None, hil: bool, out_dir: Path) -> list[str]:
+    """Run every configuration and write the comparison; returns the lines to print."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    runs: list[tuple[str, Path]] = []
+    for path in paths:
+        base = config.load(path, overrides)
+        variants = [("ideal", base)] + ([("bench", with_bench(base, bench))] if bench else [])
+        for setting, cfg in variants:
+            label = f"{path.stem} ({setting})" if bench else path.stem
+            run = out_dir / f"{path.stem}-{setting}"
+            s = _run(cfg, run, hil)
+            runs.append((label, run))
+            commands = s["commands"].values()
+            for axis, m in s["metrics"].items():
+                rows.append({"config": path.stem, "setting": setting, "axis": axis,
+                             **{k: m.get(k) for k in METRICS},
+                             "effort": sum(c["effort"] for c in commands),
+                             "chattering": sum(c["chattering"] for c in commands),
+                             "exit": s["exit"]["code"]})
+    columns = ["config", "setting", "axis", *METRICS, "effort", "chattering", "exit"]
+    with open(out_dir / "table.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns)
+        w.writeheader()
+        w.writerows(rows)
+
+    def fmt(v: Any) -> str:
+        return "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    md = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    md += ["| " + " | ".join(fmt(r[c]) for c in columns) + " |" for r in rows]
+    (out_dir / "table.md").write_text("\n".join(md) + "\n")
+    _overlay(runs, out_dir / "errors-overlay.png")
+    widths = [max(len(c), *(len(fmt(r[c])) for r in rows)) for c in columns]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(columns, widths))]
+    lines += ["  ".join(fmt(r[c]).rjust(w) for c, w in zip(columns, widths)) for r in rows]
+    lines += [f"written: {out_dir / 'table.csv'}, {out_dir / 'table.md'}, {out_dir / 'errors-overlay.png'}"]
+    return lines
+
+
+def _overlay(runs: list[tuple[str, Path]], path: Path) -> None:
+    first = load_record(runs[0][1] / "controller")
+    axes = [c[:-4] for c in first.groups.get("references", ()) if c.endswith("_ref")]
+    fig, subs = plt.subplots(len(axes), 1, figsize=(8, 1.9 * len(axes)), sharex=True, squeeze=False)
+    for label, run in runs:
+        p, c = load_record(run / "plant"), load_record(run / "controller")
+        n = min(len(p), len(c))
+        for ax, name in zip(subs[:, 0], axes):
+            if name in p:
+                ax.plot(p["t_s"][:n], c[f"{name}_ref"][:n] - p[name][:n], lw=0.9, label=label)
+    for ax, name in zip(subs[:, 0], axes):
+        ax.set_ylabel(f"e_{name}")
+        ax.grid(alpha=0.3)
+    subs[0, 0].legend(fontsize=7, ncol=2)
+    subs[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def default_out() -> Path:
+    return Path("runs") / f"table-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+
