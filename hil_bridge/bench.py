@@ -111,6 +111,25 @@ def chain_cost_us(n: int) -> tuple[float, float]:
     return costs[0], costs[1]
 
 
+def swarm_seconds(particles: int, sim_s: float) -> tuple[float, float]:
+    """Seconds to evaluate one swarm of SC-tuning particles at once (the tuner's process pool)
+    and one after the other in this process, the same positions in both."""
+    from hil_bridge.tune import SwarmEvaluator
+    cfg = config.load(CONFIG.with_name("quadrotor-sc.toml"), [f"run.duration_s={sim_s}"])
+    keys = list(cfg.tune.variables)
+    lo = np.array([cfg.tune.variables[k][0] for k in keys])
+    hi = np.array([cfg.tune.variables[k][1] for k in keys])
+    xs = lo + np.random.default_rng(0).random((particles, len(keys))) * (hi - lo)
+    times = []
+    for workers in (cfg.tune.workers, 1):
+        evaluator = SwarmEvaluator(cfg, workers)
+        t0 = time.perf_counter()
+        evaluator(xs)
+        times.append(time.perf_counter() - t0)
+        evaluator.close()
+    return times[0], times[1]
+
+
 def plant_cost_us(n: int) -> float:
     cfg = config.load(CONFIG)
     core = PlantCore(cfg)
@@ -156,9 +175,14 @@ def main(quick: bool = False) -> int:
     print(f"   {chains:.1f} us per tick against {ideal:.1f} us with ideal chains: "
           f"{chains - ideal:.1f} us added")
 
+    at_once, serial = swarm_seconds(30 if not quick else 4, 10.0 if not quick else 1.0)
+    print(f"\n4. a swarm of {30 if not quick else 4} SC-tuning particles, {10 if not quick else 1} s "
+          "helix each: at once (process pool) against one after the other")
+    print(f"   {at_once:.2f} s against {serial:.2f} s: {serial / at_once:.2f} times faster")
+
     pp = pingpong(same, same, n_pp)
     cost = plant_cost_us(2000 if quick else 20000)
-    print("\n4. plant cost (quadrotor, RK4) per sub-step, against the same-CPU ping-pong round trip")
+    print("\n5. plant cost (quadrotor, RK4) per sub-step, against the same-CPU ping-pong round trip")
     print(f"   {cost:.2f} us per sub-step = {cost * pp / 1e6:.3f} round trips ({1e6 / pp:.1f} us each)")
     return 0
 

@@ -119,14 +119,15 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_tune(args: argparse.Namespace) -> int:
     from hil_bridge.tune import tune
     cfg = _load(args)
+    out = Path(args.out) if args.out else None
     if not cfg.tune.variables:
         raise config.ConfigError(args.config, "tune.variables", "expected at least one decision "
                                  'variable, e.g. "controller.params.x.t_s" = [0.05, 2.0]')
     try:
-        tuned, history, cost = tune(cfg, Path(args.config), args.method)
+        tuned, history, cost = tune(cfg, Path(args.config), args.method, out=out)
     except KeyboardInterrupt:
         from hil_bridge.tune import tuned_paths
-        tuned, history = tuned_paths(Path(args.config))
+        tuned, history = tuned_paths(Path(args.config), out)
         print(f"hil tune: interrupted; the best result so far is in {tuned}", file=sys.stderr)
         return int(Exit.INTERRUPTED)
     print(f"best cost {cost:.6g}\ntuned config: {tuned}\ncost history: {history}")
@@ -200,6 +201,7 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("tune", help="tune [tune.variables] by PSO (or DE) on offline runs")
     _with_config(p)
     p.add_argument("--method", choices=("pso", "de"), help="override tune.method")
+    p.add_argument("--out", help="the tuned config (default: CONFIG-tuned.toml beside CONFIG)")
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("table", help="run several configs and print one comparison table")

@@ -166,17 +166,18 @@ class SwarmEvaluator:
             self.pool.join()
 
 
-def tuned_paths(config_path: Path) -> tuple[Path, Path]:
-    stem = config_path.with_suffix("")
-    return Path(f"{stem}-tuned.toml"), Path(f"{stem}-tuned-history.csv")
+def tuned_paths(config_path: Path, out: Path | None = None) -> tuple[Path, Path]:
+    """Where the tuned config and its cost history go: ``out`` (default NAME-tuned.toml)."""
+    target = out or Path(f"{config_path.with_suffix('')}-tuned.toml")
+    return target, Path(f"{target.with_suffix('')}-history.csv")
 
 
 def write_result(cfg: Config, config_path: Path, keys: Sequence[str], best: Sequence[float], cost: float,
-                 history: list[float], method: str) -> tuple[Path, Path]:
-    out_cfg, out_hist = tuned_paths(config_path)
+                 history: list[float], method: str, out: Path | None = None) -> tuple[Path, Path]:
+    out_cfg, out_hist = tuned_paths(config_path, out)
     tuned = with_values(dict(cfg.resolved), keys, best, cfg.source)
     body = dict(copy.deepcopy(dict(tuned.resolved)))
-    body["run"]["name"] = f"{cfg.run.name}-tuned"
+    body["run"]["name"] = out_cfg.stem
     header = (f"# Tuned by `hil tune {config_path}` ({method}, seed {cfg.tune.seed}): cost {cost:.6g}\n"
               f"# after {len(history) - 1} iterations; history in {out_hist.name}.\n")
     out_cfg.write_text(header + tomli_w.dumps(body))
@@ -187,8 +188,8 @@ def write_result(cfg: Config, config_path: Path, keys: Sequence[str], best: Sequ
     return out_cfg, out_hist
 
 
-def tune(cfg: Config, config_path: Path, method: str | None = None,
-         quiet: bool = False) -> tuple[Path, Path, float]:
+def tune(cfg: Config, config_path: Path, method: str | None = None, quiet: bool = False,
+         out: Path | None = None) -> tuple[Path, Path, float]:
     """Tune ``cfg``'s variables; writes the tuned config and the cost history after every
     iteration, so an interrupted run keeps its best result so far."""
     t = cfg.tune
@@ -200,14 +201,14 @@ def tune(cfg: Config, config_path: Path, method: str | None = None,
     evaluator = SwarmEvaluator(cfg, t.workers)
     history: list[float] = []
     started = time.perf_counter()
-    paths: tuple[Path, Path] = tuned_paths(config_path)
+    paths: tuple[Path, Path] = tuned_paths(config_path, out)
     best_cost = math.inf
 
     def progress(it: int, best: np.ndarray, cost: float) -> None:
         nonlocal paths, best_cost
         history.append(cost)
         best_cost = cost
-        paths = write_result(cfg, config_path, keys, list(best), cost, history, method)
+        paths = write_result(cfg, config_path, keys, list(best), cost, history, method, out)
         if not quiet:
             done = int(30 * it / t.iterations)
             print(f"\r{method} [{'#' * done}{'.' * (30 - done)}] {it}/{t.iterations}  best {cost:.6g}  "
