@@ -126,3 +126,35 @@ def test_hil_table_compares_laws_offline_and_over_the_bench(tmp_path: Path) -> N
     assert all(chat[(c, "bench")] > chat[(c, "ideal")] for c in ("quadrotor-pid", "quadrotor-sc"))
     assert (out / "table.md").read_text().startswith("| config | setting | axis |")
     assert (out / "errors-overlay.png").stat().st_size > 10_000
+
+
+def test_an_interrupted_tuning_keeps_its_best_result(tmp_path: Path, procs: object) -> None:
+    import signal
+    import time as _time
+
+    from conftest import wait_for
+    cfg_path = tmp_path / "sc.toml"
+    cfg_path.write_text(SC.read_text().replace("duration_s = 20.0", "duration_s = 2.0")
+                        .replace("iterations = 30", "iterations = 1000"))
+    tuned = tmp_path / "sc-tuned.toml"
+    p = procs.start("tune", str(cfg_path))  # type: ignore[attr-defined]
+    wait_for(lambda: (tmp_path / "sc-tuned-history.csv").exists()
+             and len((tmp_path / "sc-tuned-history.csv").read_text().splitlines()) >= 3, 120, "two iterations")
+    p.send_signal(signal.SIGINT)
+    started = _time.monotonic()
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and "the best result so far is in" in err
+    assert _time.monotonic() - started < 30
+    best = config.load(tuned)  # a whole, loadable config
+    assert best.controller.parts["params"].x.lambda_1_s > 0
+
+
+def test_hil_table_over_two_processes(tmp_path: Path) -> None:
+    import csv
+    out = tmp_path / "table"
+    r = hil("table", str(CONFIGS / "quadrotor-pid.toml"), str(CONFIGS / "quadrotor-sc.toml"), "--hil",
+            "--set", "run.duration_s=1.0", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader(open(out / "table.csv")))
+    assert {row["exit"] for row in rows} == {"0"} and len(rows) == 8
+    assert (out / "quadrotor-pid-ideal" / "plant.node.json").exists()  # it did run two nodes
