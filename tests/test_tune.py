@@ -138,8 +138,8 @@ def test_an_interrupted_tuning_keeps_its_best_result(tmp_path: Path, procs: obje
                         .replace("iterations = 30", "iterations = 1000"))
     tuned = tmp_path / "sc-tuned.toml"
     p = procs.start("tune", str(cfg_path))  # type: ignore[attr-defined]
-    wait_for(lambda: (tmp_path / "sc-tuned-history.csv").exists()
-             and len((tmp_path / "sc-tuned-history.csv").read_text().splitlines()) >= 3, 120, "two iterations")
+    history = tmp_path / "sc-tuned-history.csv"
+    wait_for(lambda: history.exists() and len(history.read_text().splitlines()) >= 3, 120, "two iterations")
     p.send_signal(signal.SIGINT)
     started = _time.monotonic()
     _, err = p.communicate(timeout=60)
