@@ -76,7 +76,7 @@ def test_bad_tuner_input_is_refused_before_any_run(case: str) -> None:
 
 
 def test_hil_tune_without_variables_is_refused() -> None:
-    r = hil("tune", str(SC))
+    r = hil("tune", str(CONFIGS / "quadrotor-pid.toml"))
     assert r.returncode == 2 and "tune.variables" in r.stderr
 
 
@@ -84,8 +84,9 @@ def test_a_tuned_sc_flies_the_helix_with_smaller_itae(tmp_path: Path) -> None:
     """A small PSO (6 particles, 4 iterations) over the position loops' (lambda, T) on a 5 s
     helix: the tuned config's ITAE is below the untuned one's, and the written config holds it."""
     cfg_path = tmp_path / "sc.toml"
-    cfg_path.write_text(SC.read_text().replace("duration_s = 20.0", "duration_s = 5.0") + """
-[tune]
+    text = SC.read_text().replace("duration_s = 20.0", "duration_s = 5.0")
+    head, _, _ = text.partition("[tune]")  # the shipped [tune] tunes all six loops: too long here
+    cfg_path.write_text(head + """[tune]
 particles = 6
 iterations = 4
 seed = 3
