@@ -1,0 +1,91 @@
+"""MAVLink 2 for the PX4 simulator interface, through pymavlink (common dialect, never
+hand-framed).
+
+The plant side sends HIL_SENSOR, HIL_GPS and HIL_STATE_QUATERNION and receives
+HIL_ACTUATOR_CONTROLS; an autopilot side does the reverse. Decoding goes through pymavlink's
+``parse_buffer`` (a whole read at a time: per-byte parsing is several times slower). Bytes that
+are not MAVLink, messages that fail their CRC, and messages from another system id are counted
+and dropped, never raised.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+# HIL_SENSOR fields_updated: a group is used by PX4 only if all its bits are set.
+ACCEL_BITS = 0b111
+GYRO_BITS = 0b111 << 3
+MAG_BITS = 0b111 << 6
+BARO_BITS = (1 << 9) | (1 << 11) | (1 << 12)
+DIFF_PRESSURE_BIT = 1 << 10
+ALL_SENSOR_BITS = ACCEL_BITS | GYRO_BITS | MAG_BITS | BARO_BITS
+ARMED_BIT = 128
+"""HIL_ACTUATOR_CONTROLS.mode: set when armed (seen: 1 disarmed, 129 armed)."""
+LOCKSTEP_FLAG = 1
+
+
+class MavlinkCodec:
+    """Packs our messages and parses the peer's, for one (system, component) identity."""
+
+    def __init__(self, system_id: int = 1, component_id: int = 1, peer_system_id: int | None = None) -> None:
+        self.mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True  # resynchronise on garbage instead of raising
+        self.peer_system_id = peer_system_id
+        self.counters: Counter[str] = Counter()
+
+    # -- sending -----------------------------------------------------------------------------
+    def hil_sensor(self, time_usec: int, accel_frd: Sequence[float], gyro_frd: Sequence[float],
+                   mag_frd_gauss: Sequence[float], abs_pressure_hpa: float, pressure_alt_m: float,
+                   temperature_c: float, fields_updated: int = ALL_SENSOR_BITS, sensor_id: int = 0) -> bytes:
+        msg = self.mav.hil_sensor_encode(time_usec, *accel_frd, *gyro_frd, *mag_frd_gauss, abs_pressure_hpa,
+                                         0.0, pressure_alt_m, temperature_c, fields_updated, sensor_id)
+        return bytes(msg.pack(self.mav))
+
+    def hil_gps(self, time_usec: int, gps: dict[str, int]) -> bytes:
+        msg = self.mav.hil_gps_encode(time_usec, gps["fix_type"], gps["lat"], gps["lon"], gps["alt"],
+                                      gps["eph"], gps["epv"], gps["vel"], gps["vn"], gps["ve"], gps["vd"],
+                                      gps["cog"], gps["satellites_visible"])
+        return bytes(msg.pack(self.mav))
+
+    def hil_state_quaternion(self, time_usec: int, q_wxyz: Sequence[float], rates_frd: Sequence[float],
+                             gps: dict[str, int], accel_frd_mg: Sequence[int]) -> bytes:
+        msg = self.mav.hil_state_quaternion_encode(
+            time_usec, list(q_wxyz), *rates_frd, gps["lat"], gps["lon"], gps["alt"], gps["vn"], gps["ve"],
+            gps["vd"], 0, 0, *accel_frd_mg)
+        return bytes(msg.pack(self.mav))
+
+    def hil_actuator_controls(self, time_usec: int, controls: Sequence[float], armed: bool,
+                              lockstep: bool = True) -> bytes:
+        padded = [*controls, *([0.0] * (16 - len(controls)))]
+        msg = self.mav.hil_actuator_controls_encode(time_usec, padded, (ARMED_BIT | 1) if armed else 1,
+                                                    LOCKSTEP_FLAG if lockstep else 0)
+        return bytes(msg.pack(self.mav))
+
+    def heartbeat(self) -> bytes:
+        msg = self.mav.heartbeat_encode(mavlink2.MAV_TYPE_GENERIC, mavlink2.MAV_AUTOPILOT_GENERIC, 0, 0,
+                                        mavlink2.MAV_STATE_ACTIVE)
+        return bytes(msg.pack(self.mav))
+
+    # -- receiving ---------------------------------------------------------------------------
+    def parse(self, data: bytes) -> list[Any]:
+        """Every whole message in ``data`` (partial ones wait for the next call)."""
+        errors_before = self.mav.total_receive_errors
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except mavlink2.MAVError:
+            self.counters["undecodable"] += 1
+            return []
+        self.counters["bad_crc_or_garbage"] += self.mav.total_receive_errors - errors_before
+        out = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.counters["bad_crc_or_garbage"] += 1
+            elif self.peer_system_id is not None and m.get_srcSystem() != self.peer_system_id:
+                self.counters["foreign"] += 1
+            else:
+                out.append(m)
+        return out
