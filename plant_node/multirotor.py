@@ -1,0 +1,188 @@
+"""A multirotor with a general rotor layout and per-rotor motor commands: the plant PX4 flies.
+
+The dynamics are the quadrotor model of ``plant_node/quadrotor.py`` (Euler angles, z up, the
+same coupling, friction and drag terms), with the torques computed from the layout instead of
+the "+" layout's fixed U2, U3, U4:
+
+    F_i = b w_i^2,   tau_x = sum y_i F_i,   tau_y = -sum x_i F_i,   tau_z = sum s_i k F_i,
+    Wr = -sum s_i w_i   (the gyroscopic term; for the "+" layout this is w1 - w2 + w3 - w4)
+
+with rotor positions (x_i, y_i) in body FLU metres and ``s_i`` = +1 for a rotor whose drag
+torque on the body is positive about z up (one spinning clockwise seen from above).
+
+The input is one normalised command per rotor in [0, 1], as PX4's HIL_ACTUATOR_CONTROLS carries
+them. The motor model is PX4's Gazebo one: the commanded speed is ``command * w_max``, followed
+with time constant ``motor_tau_up_s`` when speeding up and ``motor_tau_down_s`` when slowing.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from hil_bridge.constants import GRAVITY_M_S2
+from hil_bridge.frames import frd_to_flu
+from hil_bridge.interfaces import ConfigTypes
+from hil_bridge.signals import SignalTable
+from plant_node.integrators import INTEGRATORS, Derivatives
+from plant_node.quadrotor import QuadrotorInitial, QuadrotorPlant
+
+POS = {"min_exclusive": 0.0}
+NONNEG = {"min": 0.0}
+FOUR = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class MultirotorParams:
+    """Defaults: the 3DR Iris as PX4's Gazebo model describes it (shared/reference/mavlink-px4.md);
+    the reference gives no rotor inertia, friction or body drag for it, so those are 0 here."""
+
+    mass_kg: float = field(default=1.5, metadata=POS)
+    inertia_x_kg_m2: float = field(default=0.029125, metadata=POS)
+    inertia_y_kg_m2: float = field(default=0.029125, metadata=POS)
+    inertia_z_kg_m2: float = field(default=0.055225, metadata=POS)
+    rotor_inertia_kg_m2: float = field(default=0.0, metadata=NONNEG)
+    thrust_coeff_n_s2: float = field(default=5.84e-6, metadata=POS)
+    moment_coeff_m: float = field(default=0.06, metadata=NONNEG)
+    """Rotor drag torque per unit thrust (k: tau = k F)."""
+    rot_friction_x_n_m_s2: float = field(default=0.0, metadata=NONNEG)
+    rot_friction_y_n_m_s2: float = field(default=0.0, metadata=NONNEG)
+    rot_friction_z_n_m_s2: float = field(default=0.0, metadata=NONNEG)
+    trans_drag_x_n_s_m: float = field(default=0.0, metadata=NONNEG)
+    trans_drag_y_n_s_m: float = field(default=0.0, metadata=NONNEG)
+    trans_drag_z_n_s_m: float = field(default=0.0, metadata=NONNEG)
+    motor_tau_up_s: float = field(default=0.0125, metadata=POS)
+    motor_tau_down_s: float = field(default=0.025, metadata=POS)
+    rotor_speed_max_rad_s: float = field(default=1100.0, metadata=POS)
+    rotor_x_m: FOUR = (0.1515, -0.1515, 0.1515, -0.1515)
+    """Rotor positions, body FLU, in PX4's motor order (PX4's table has them in FRD)."""
+    rotor_y_m: FOUR = (-0.245, 0.1875, 0.245, -0.1875)
+    rotor_yaw_sign: FOUR = (-1.0, -1.0, 1.0, 1.0)
+    """+1: the rotor's drag torque on the body is positive about z up (it spins clockwise seen
+    from above). PX4's positive moment coefficient (counter-clockwise) is -1 here."""
+    integrator: str = field(default="rk4", metadata={"choices": tuple(INTEGRATORS)})
+
+    def hover_command(self) -> float:
+        """The command at which the four rotors together carry the weight."""
+        w = math.sqrt(self.mass_kg * GRAVITY_M_S2 / (4.0 * self.thrust_coeff_n_s2))
+        return w / self.rotor_speed_max_rad_s
+
+
+def make_derivatives(p: MultirotorParams) -> Derivatives:
+    """``f(t, x, w_cmd) -> x'`` for the state layout of :class:`QuadrotorPlant`."""
+    ix, iy, iz = p.inertia_x_kg_m2, p.inertia_y_kg_m2, p.inertia_z_kg_m2
+    a1, a2, a3 = (iy - iz) / ix, -p.rot_friction_x_n_m_s2 / ix, -p.rotor_inertia_kg_m2 / ix
+    a4, a5, a6 = (iz - ix) / iy, -p.rot_friction_y_n_m_s2 / iy, p.rotor_inertia_kg_m2 / iy
+    a7, a8 = (ix - iy) / iz, -p.rot_friction_z_n_m_s2 / iz
+    m = p.mass_kg
+    a9, a10, a11 = -p.trans_drag_x_n_s_m / m, -p.trans_drag_y_n_s_m / m, -p.trans_drag_z_n_s_m / m
+    b, k, g = p.thrust_coeff_n_s2, p.moment_coeff_m, GRAVITY_M_S2
+    xs, ys, ss = p.rotor_x_m, p.rotor_y_m, p.rotor_yaw_sign
+    up, down = 1.0 / p.motor_tau_up_s, 1.0 / p.motor_tau_down_s
+    cos, sin = math.cos, math.sin
+
+    def f(t: float, x: Sequence[float], w_cmd: Sequence[float]) -> list[float]:
+        phi, th, psi = x[3], x[4], x[5]
+        vx, vy, vz, dphi, dth, dpsi = x[6], x[7], x[8], x[9], x[10], x[11]
+        w = x[12:16]
+        forces = [b * wi * wi for wi in w]
+        thrust = sum(forces) / m
+        tau_x = sum(y * fi for y, fi in zip(ys, forces))
+        tau_y = -sum(xx * fi for xx, fi in zip(xs, forces))
+        tau_z = k * sum(s * fi for s, fi in zip(ss, forces))
+        wr = -sum(s * wi for s, wi in zip(ss, w))
+        cphi, sphi, cth, sth, cpsi, spsi = cos(phi), sin(phi), cos(th), sin(th), cos(psi), sin(psi)
+        return [
+            vx, vy, vz, dphi, dth, dpsi,
+            a9 * vx + (cphi * sth * cpsi + sphi * spsi) * thrust,
+            a10 * vy + (cphi * sth * spsi - sphi * cpsi) * thrust,
+            a11 * vz + cphi * cth * thrust - g,
+            a1 * dth * dpsi + a2 * dphi * dphi + a3 * wr * dth + tau_x / ix,
+            a4 * dphi * dpsi + a5 * dth * dth + a6 * wr * dphi + tau_y / iy,
+            a7 * dphi * dth + a8 * dpsi * dpsi + tau_z / iz,
+            *((c - wi) * (up if c > wi else down) for c, wi in zip(w_cmd, w)),
+        ]
+
+    return f
+
+
+@dataclass(frozen=True)
+class MultirotorInitial(QuadrotorInitial):
+    pass
+
+
+class MultirotorPlant:
+    """Four rotors in any layout, commanded one by one with normalised commands."""
+
+    state: ClassVar[SignalTable] = QuadrotorPlant.state
+    outputs: ClassVar[SignalTable] = QuadrotorPlant.outputs
+    inputs: ClassVar[SignalTable] = SignalTable.of(("m1", "1"), ("m2", "1"), ("m3", "1"), ("m4", "1"))
+    extras: ClassVar[SignalTable] = QuadrotorPlant.extras
+
+    @classmethod
+    def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
+        return {"params": MultirotorParams, "initial": MultirotorInitial}
+
+    def __init__(self, parts: Mapping[str, Any], dt_s: float, substeps: int,
+                 rng: np.random.Generator) -> None:
+        self.params: MultirotorParams = parts["params"]
+        self.initial: MultirotorInitial = parts["initial"]
+        self.substeps, self.h = substeps, dt_s / substeps
+        self._f = make_derivatives(self.params)
+        self._step = INTEGRATORS[self.params.integrator]
+
+    def rotor_commands(self, u: Sequence[float]) -> list[float]:
+        """Commanded rotor speeds (rad/s): the normalised commands, clipped to [0, 1], times w_max."""
+        w_max = self.params.rotor_speed_max_rad_s
+        return [min(max(c, 0.0), 1.0) * w_max for c in u]
+
+    def initial_state(self) -> list[float]:
+        i = self.initial
+        w0 = self.params.hover_command() * self.params.rotor_speed_max_rad_s if i.rotors_at_hover else 0.0
+        return [*i.position_m, *i.attitude_rad, *i.velocity_m_s, *i.angular_rate_rad_s, w0, w0, w0, w0]
+
+    def advance(self, x: Sequence[float], u: Sequence[float], tick: int, first: int = 0,
+                count: int | None = None) -> list[float]:
+        w_cmd = self.rotor_commands(u)
+        f, step, h = self._f, self._step, self.h
+        base = tick * self.substeps
+        xs = list(x)
+        for j in range(first, first + (self.substeps - first if count is None else count)):
+            xs = step(f, (base + j) * h, xs, w_cmd, h)
+        return xs
+
+    def measure(self, x: Sequence[float], tick: int) -> list[float]:
+        return list(x[:12])
+
+    def extras_row(self, x: Sequence[float], u: Sequence[float]) -> list[float]:
+        return self.rotor_commands(u)
+
+    def safe_input(self) -> list[float]:
+        """Motors off."""
+        return [0.0, 0.0, 0.0, 0.0]
+
+
+# PX4's quadrotor-x allocation for the Iris (airframe 10016), body FRD: (x, y, moment coefficient)
+PX4_QUAD_X_IRIS: tuple[tuple[float, float, float], ...] = (
+    (0.1515, 0.245, 0.05), (-0.1515, -0.1875, 0.05), (0.1515, -0.245, -0.05), (-0.1515, 0.1875, -0.05))
+
+
+def px4_motor_order(params: MultirotorParams,
+                    px4: Sequence[tuple[float, float, float]] = PX4_QUAD_X_IRIS) -> list[int]:
+    """For each PX4 motor (controls index), the index of our rotor at the same place turning the
+    same way. Raises ValueError if the layouts differ (a rotor without a PX4 counterpart)."""
+    order = []
+    for i, (x_frd, y_frd, km) in enumerate(px4):
+        x, y, _ = frd_to_flu((x_frd, y_frd, 0.0))
+        sign = -1.0 if km > 0 else 1.0  # PX4: positive = counter-clockwise; ours: +1 = clockwise
+        match = [j for j in range(4) if math.isclose(params.rotor_x_m[j], x, abs_tol=1e-6)
+                 and math.isclose(params.rotor_y_m[j], y, abs_tol=1e-6) and params.rotor_yaw_sign[j] == sign]
+        if len(match) != 1:
+            raise ValueError(f"PX4 motor {i + 1} at FRD ({x_frd}, {y_frd}) has no single counterpart in "
+                             "plant.params.rotor_x_m / rotor_y_m / rotor_yaw_sign")
+        order.append(match[0])
+    return order

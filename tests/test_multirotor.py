@@ -1,0 +1,98 @@
+"""The general-layout multirotor against the thesis's quadrotor, the Iris, and PX4's motor order."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from hil_bridge.constants import GRAVITY_M_S2
+from plant_node.multirotor import MultirotorInitial, MultirotorParams, MultirotorPlant, px4_motor_order
+from plant_node.quadrotor import QuadrotorInitial, QuadrotorParams, QuadrotorPlant, mix
+
+Q = QuadrotorParams()
+L = Q.arm_length_m
+PLUS = MultirotorParams(   # the thesis's quadrotor in the general form: "+" layout, k = d / b
+    mass_kg=Q.mass_kg, inertia_x_kg_m2=Q.inertia_x_kg_m2, inertia_y_kg_m2=Q.inertia_y_kg_m2,
+    inertia_z_kg_m2=Q.inertia_z_kg_m2, rotor_inertia_kg_m2=Q.rotor_inertia_kg_m2,
+    thrust_coeff_n_s2=Q.thrust_coeff_n_s2, moment_coeff_m=Q.drag_coeff_n_m_s2 / Q.thrust_coeff_n_s2,
+    rot_friction_x_n_m_s2=Q.rot_friction_x_n_m_s2, rot_friction_y_n_m_s2=Q.rot_friction_y_n_m_s2,
+    rot_friction_z_n_m_s2=Q.rot_friction_z_n_m_s2, trans_drag_x_n_s_m=Q.trans_drag_x_n_s_m,
+    trans_drag_y_n_s_m=Q.trans_drag_y_n_s_m, trans_drag_z_n_s_m=Q.trans_drag_z_n_s_m,
+    motor_tau_up_s=Q.motor_tau_s, motor_tau_down_s=Q.motor_tau_s,
+    rotor_speed_max_rad_s=Q.rotor_speed_max_rad_s,
+    rotor_x_m=(L, 0.0, -L, 0.0), rotor_y_m=(0.0, -L, 0.0, L), rotor_yaw_sign=(-1.0, 1.0, -1.0, 1.0))
+
+
+def plant(cls: type, params: object, initial: object, rate_hz: int = 1000) -> object:
+    return cls({"params": params, "initial": initial}, 1.0 / rate_hz, 1, np.random.default_rng(0))
+
+
+def test_in_the_plus_layout_it_flies_exactly_like_the_thesis_quadrotor() -> None:
+    """2 s of varying thrust and torques: the general torques (sum of y_i F_i, ...) and the
+    "+" layout's U2, U3, U4 are the same sums in another order, so the two stay within 1e-9."""
+    quad = plant(QuadrotorPlant, Q, QuadrotorInitial())
+    multi = plant(MultirotorPlant, PLUS, MultirotorInitial())
+    xq, xm = quad.initial_state(), multi.initial_state()  # type: ignore[attr-defined]
+    assert xq == pytest.approx(xm, rel=1e-12)
+    rng = np.random.default_rng(4)
+    for k in range(2000):
+        if k % 50 == 0:
+            u = [Q.mass_kg * GRAVITY_M_S2 * rng.uniform(0.9, 1.2), *rng.uniform(-0.02, 0.02, 2),
+                 rng.uniform(-2e-3, 2e-3)]
+        xq = quad.advance(xq, u, k)  # type: ignore[attr-defined]
+        xm = multi.advance(xm, [w / Q.rotor_speed_max_rad_s for w in mix(Q, u)], k)  # type: ignore[attr-defined]
+    assert abs(xq[5]) > 0.01 and abs(xq[0]) > 0.01  # it did turn and move
+    assert xm == pytest.approx(xq, rel=1e-9, abs=1e-12)
+
+
+def test_the_iris_hovers_at_its_hover_command() -> None:
+    p = MultirotorParams()
+    assert p.hover_command() == pytest.approx(math.sqrt(1.5 * 9.81 / (4 * 5.84e-6)) / 1100)
+    assert 0.6 < p.hover_command() < 0.8
+    iris = plant(MultirotorPlant, p, MultirotorInitial())
+    x = iris.initial_state()  # type: ignore[attr-defined]
+    for k in range(2000):
+        x = iris.advance(x, [p.hover_command()] * 4, k)  # type: ignore[attr-defined]
+    assert abs(x[2]) < 1e-9 and max(abs(v) for v in x[3:12]) < 1e-9
+
+
+def test_motors_speed_up_and_slow_down_with_their_own_time_constants() -> None:
+    p = MultirotorParams()
+    iris = plant(MultirotorPlant, p, MultirotorInitial(rotors_at_hover=False), rate_hz=10_000)
+    x = iris.initial_state()  # type: ignore[attr-defined]
+    for k in range(round(p.motor_tau_up_s * 10_000)):
+        x = iris.advance(x, [1.0] * 4, k)  # type: ignore[attr-defined]
+    assert x[12] == pytest.approx(p.rotor_speed_max_rad_s * (1 - math.exp(-1)), rel=1e-6)
+    x[12:16] = [p.rotor_speed_max_rad_s] * 4
+    for k in range(round(p.motor_tau_down_s * 10_000)):
+        x = iris.advance(x, [0.0] * 4, k)  # type: ignore[attr-defined]
+    assert x[12] == pytest.approx(p.rotor_speed_max_rad_s * math.exp(-1), rel=1e-6)
+
+
+def test_px4_motor_order_maps_each_px4_motor_onto_the_rotor_at_its_place() -> None:
+    assert px4_motor_order(MultirotorParams()) == [0, 1, 2, 3]  # the Iris defaults are in PX4's order
+    p = MultirotorParams()
+    perm = [2, 0, 3, 1]  # our rotor j is PX4's motor perm[j]
+    shuffled = dataclasses.replace(
+        p, rotor_x_m=tuple(p.rotor_x_m[i] for i in perm), rotor_y_m=tuple(p.rotor_y_m[i] for i in perm),
+        rotor_yaw_sign=tuple(p.rotor_yaw_sign[i] for i in perm))
+    order = px4_motor_order(shuffled)
+    assert [perm[j] for j in order] == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="PX4 motor 1"):
+        px4_motor_order(dataclasses.replace(p, rotor_yaw_sign=(1.0, -1.0, 1.0, 1.0)))
+
+
+def test_a_px4_roll_command_rolls_the_iris_right() -> None:
+    """PX4 rolls right (FRD roll > 0) by speeding up its left motors (3 front-left, 2 rear-left).
+    A positive FLU roll lifts the left (+y) side too: the same motion, so our roll rate is
+    positive (roll is the same angle in both frames)."""
+    p = MultirotorParams()
+    iris = plant(MultirotorPlant, p, MultirotorInitial())
+    h = p.hover_command()
+    x = iris.initial_state()  # type: ignore[attr-defined]
+    for k in range(100):
+        x = iris.advance(x, [h - 0.01, h + 0.01, h + 0.01, h - 0.01], k)  # type: ignore[attr-defined]
+    assert x[9] > 0.1 and abs(x[10]) < 0.2 * abs(x[9])
