@@ -25,10 +25,19 @@ from typing import Any, ClassVar
 import numpy as np
 
 from hil_bridge.constants import GRAVITY_M_S2
-from hil_bridge.frames import frd_to_flu
+from hil_bridge.frames import (
+    ENU_TO_NED,
+    FLU_TO_FRD,
+    body_rates,
+    flu_to_frd,
+    frd_to_flu,
+    quaternion_wxyz,
+    rotation_zyx,
+)
 from hil_bridge.interfaces import ConfigTypes
 from hil_bridge.signals import SignalTable
 from plant_node.integrators import INTEGRATORS, Derivatives
+from plant_node.px4_sensors import Home, Px4Sensors, SensorNoise, gps_fields, specific_force_frd
 from plant_node.quadrotor import QuadrotorInitial, QuadrotorPlant
 
 POS = {"min_exclusive": 0.0}
@@ -65,6 +74,9 @@ class MultirotorParams:
     """+1: the rotor's drag torque on the body is positive about z up (it spins clockwise seen
     from above). PX4's positive moment coefficient (counter-clockwise) is -1 here."""
     integrator: str = field(default="rk4", metadata={"choices": tuple(INTEGRATORS)})
+    ground_contact: bool = True
+    """A flat ground at z = 0: the vehicle rests on it (level, still) while its thrust cannot lift
+    it. PX4 starts disarmed on the ground."""
 
     def hover_command(self) -> float:
         """The command at which the four rotors together carry the weight."""
@@ -112,7 +124,17 @@ def make_derivatives(p: MultirotorParams) -> Derivatives:
 
 @dataclass(frozen=True)
 class MultirotorInitial(QuadrotorInitial):
-    pass
+    rotors_at_hover: bool = False
+    """PX4 starts disarmed, rotors at rest."""
+
+
+@dataclass(frozen=True)
+class Px4Spec:
+    """What the plant reports over PX4's simulator interface."""
+
+    home: Home = Home()
+    noise: SensorNoise = SensorNoise()
+    gps_rate_hz: float = field(default=10.0, metadata={"min_exclusive": 0.0})
 
 
 class MultirotorPlant:
@@ -125,15 +147,50 @@ class MultirotorPlant:
 
     @classmethod
     def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
-        return {"params": MultirotorParams, "initial": MultirotorInitial}
+        return {"params": MultirotorParams, "initial": MultirotorInitial, "px4": Px4Spec}
 
     def __init__(self, parts: Mapping[str, Any], dt_s: float, substeps: int,
                  rng: np.random.Generator) -> None:
         self.params: MultirotorParams = parts["params"]
         self.initial: MultirotorInitial = parts["initial"]
-        self.substeps, self.h = substeps, dt_s / substeps
+        self.px4: Px4Spec = parts["px4"]
+        self.dt_s, self.substeps, self.h = dt_s, substeps, dt_s / substeps
         self._f = make_derivatives(self.params)
         self._step = INTEGRATORS[self.params.integrator]
+        self._rng = rng
+        self._sensors: Px4Sensors | None = None  # built on first use: the field model takes a moment
+        self._motor_order: list[int] | None = None
+
+    @property
+    def motor_order(self) -> list[int]:
+        """Our rotor index for each PX4 motor (controls index); ValueError for a non-PX4 layout."""
+        if self._motor_order is None:
+            self._motor_order = px4_motor_order(self.params)
+        return self._motor_order
+
+    def from_px4(self, controls: Sequence[float]) -> list[float]:
+        """PX4's motor commands (its order) as this plant's inputs (our rotor order)."""
+        u = [0.0] * 4
+        for px4_index, rotor in enumerate(self.motor_order):
+            u[rotor] = float(controls[px4_index])
+        return u
+
+    def px4_sample(self, x: Sequence[float], u: Sequence[float]) -> dict[str, Any]:
+        """HIL_SENSOR, HIL_GPS and ground-truth quantities for state ``x`` under input ``u``."""
+        if self._sensors is None:
+            self._sensors = Px4Sensors(self.px4.home, self.px4.noise, 1.0 / self.dt_s, self._rng)
+        accel_enu = self._f(0.0, x, self.rotor_commands(u))[6:9]
+        if self.params.ground_contact and x[2] <= 0.0 and accel_enu[2] < 0.0:
+            accel_enu = [0.0, 0.0, 0.0]  # resting on the ground
+        r_ned_frd = ENU_TO_NED @ rotation_zyx(x[3], x[4], x[5]) @ FLU_TO_FRD
+        sf = specific_force_frd(accel_enu, x[3], x[4], x[5])
+        return {
+            "sensor": self._sensors.sample(x, accel_enu),
+            "gps": gps_fields(self.px4.home, x[0:3], x[6:9]),
+            "quaternion": quaternion_wxyz(r_ned_frd),
+            "rates_frd": flu_to_frd(body_rates(x[3], x[4], x[9], x[10], x[11])),
+            "accel_frd_mg": tuple(round(a / GRAVITY_M_S2 * 1000) for a in sf),
+        }
 
     def rotor_commands(self, u: Sequence[float]) -> list[float]:
         """Commanded rotor speeds (rad/s): the normalised commands, clipped to [0, 1], times w_max."""
@@ -153,6 +210,8 @@ class MultirotorPlant:
         xs = list(x)
         for j in range(first, first + (self.substeps - first if count is None else count)):
             xs = step(f, (base + j) * h, xs, w_cmd, h)
+            if self.params.ground_contact and xs[2] <= 0.0 and xs[8] <= 0.0:
+                xs[2:12] = [0.0, 0.0, 0.0, xs[5], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # resting, yaw kept
         return xs
 
     def measure(self, x: Sequence[float], tick: int) -> list[float]:

@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from hil_bridge.constants import GRAVITY_M_S2
-from plant_node.multirotor import MultirotorInitial, MultirotorParams, MultirotorPlant, px4_motor_order
+from plant_node.multirotor import (
+    MultirotorInitial,
+    MultirotorParams,
+    MultirotorPlant,
+    Px4Spec,
+    px4_motor_order,
+)
 from plant_node.quadrotor import QuadrotorInitial, QuadrotorParams, QuadrotorPlant, mix
 
 Q = QuadrotorParams()
@@ -23,18 +29,20 @@ PLUS = MultirotorParams(   # the thesis's quadrotor in the general form: "+" lay
     trans_drag_y_n_s_m=Q.trans_drag_y_n_s_m, trans_drag_z_n_s_m=Q.trans_drag_z_n_s_m,
     motor_tau_up_s=Q.motor_tau_s, motor_tau_down_s=Q.motor_tau_s,
     rotor_speed_max_rad_s=Q.rotor_speed_max_rad_s,
-    rotor_x_m=(L, 0.0, -L, 0.0), rotor_y_m=(0.0, -L, 0.0, L), rotor_yaw_sign=(-1.0, 1.0, -1.0, 1.0))
+    rotor_x_m=(L, 0.0, -L, 0.0), rotor_y_m=(0.0, -L, 0.0, L), rotor_yaw_sign=(-1.0, 1.0, -1.0, 1.0),
+    ground_contact=False)
 
 
 def plant(cls: type, params: object, initial: object, rate_hz: int = 1000) -> object:
-    return cls({"params": params, "initial": initial}, 1.0 / rate_hz, 1, np.random.default_rng(0))
+    return cls({"params": params, "initial": initial, "px4": Px4Spec()}, 1.0 / rate_hz, 1,
+               np.random.default_rng(0))
 
 
 def test_in_the_plus_layout_it_flies_exactly_like_the_thesis_quadrotor() -> None:
     """2 s of varying thrust and torques: the general torques (sum of y_i F_i, ...) and the
     "+" layout's U2, U3, U4 are the same sums in another order, so the two stay within 1e-9."""
     quad = plant(QuadrotorPlant, Q, QuadrotorInitial())
-    multi = plant(MultirotorPlant, PLUS, MultirotorInitial())
+    multi = plant(MultirotorPlant, PLUS, MultirotorInitial(rotors_at_hover=True))
     xq, xm = quad.initial_state(), multi.initial_state()  # type: ignore[attr-defined]
     assert xq == pytest.approx(xm, rel=1e-12)
     rng = np.random.default_rng(4)
@@ -52,11 +60,24 @@ def test_the_iris_hovers_at_its_hover_command() -> None:
     p = MultirotorParams()
     assert p.hover_command() == pytest.approx(math.sqrt(1.5 * 9.81 / (4 * 5.84e-6)) / 1100)
     assert 0.6 < p.hover_command() < 0.8
-    iris = plant(MultirotorPlant, p, MultirotorInitial())
+    iris = plant(MultirotorPlant, dataclasses.replace(p, ground_contact=False),
+                 MultirotorInitial(rotors_at_hover=True))
     x = iris.initial_state()  # type: ignore[attr-defined]
     for k in range(2000):
         x = iris.advance(x, [p.hover_command()] * 4, k)  # type: ignore[attr-defined]
     assert abs(x[2]) < 1e-9 and max(abs(v) for v in x[3:12]) < 1e-9
+
+
+def test_on_the_ground_it_rests_until_its_thrust_lifts_it() -> None:
+    p = MultirotorParams()
+    iris = plant(MultirotorPlant, p, MultirotorInitial(rotors_at_hover=False))
+    x = iris.initial_state()  # type: ignore[attr-defined]
+    for k in range(500):  # disarmed: motors off
+        x = iris.advance(x, [0.0] * 4, k)  # type: ignore[attr-defined]
+    assert x[2] == 0.0 and x[8] == 0.0
+    for k in range(500):  # 20 % above hover: it climbs
+        x = iris.advance(x, [1.2 * p.hover_command()] * 4, k)  # type: ignore[attr-defined]
+    assert x[2] > 0.1 and x[8] > 0.5
 
 
 def test_motors_speed_up_and_slow_down_with_their_own_time_constants() -> None:
@@ -90,7 +111,8 @@ def test_a_px4_roll_command_rolls_the_iris_right() -> None:
     A positive FLU roll lifts the left (+y) side too: the same motion, so our roll rate is
     positive (roll is the same angle in both frames)."""
     p = MultirotorParams()
-    iris = plant(MultirotorPlant, p, MultirotorInitial())
+    iris = plant(MultirotorPlant, dataclasses.replace(p, ground_contact=False),
+                 MultirotorInitial(rotors_at_hover=True))
     h = p.hover_command()
     x = iris.initial_state()  # type: ignore[attr-defined]
     for k in range(100):
