@@ -78,3 +78,16 @@ def body_rates(phi: float, theta: float, dphi: float, dtheta: float, dpsi: float
     """Body angular rates (p, q, r), in the body frame of the Euler angles, from Euler rates."""
     sf, cf, st, ct = math.sin(phi), math.cos(phi), math.sin(theta), math.cos(theta)
     return (dphi - dpsi * st, dtheta * cf + dpsi * ct * sf, -dtheta * sf + dpsi * ct * cf)
+
+
+def rotation_from_quaternion(w: float, x: float, y: float, z: float) -> np.ndarray:
+    """The rotation matrix of unit quaternion (w, x, y, z)."""
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def euler_rates(phi: float, theta: float, p: float, q: float, r: float) -> Vec3:
+    """Euler-angle rates from body rates (the inverse of :func:`body_rates`)."""
+    sf, cf, ct, tt = math.sin(phi), math.cos(phi), math.cos(theta), math.tan(theta)
+    return (p + (q * sf + r * cf) * tt, q * cf - r * sf, (q * sf + r * cf) / ct)

@@ -30,11 +30,11 @@ from hil_bridge.frames import (
     FLU_TO_FRD,
     body_rates,
     flu_to_frd,
-    frd_to_flu,
     quaternion_wxyz,
     rotation_zyx,
 )
 from hil_bridge.interfaces import ConfigTypes
+from hil_bridge.mavlink import px4_motor_order
 from hil_bridge.signals import SignalTable
 from plant_node.integrators import INTEGRATORS, Derivatives
 from plant_node.px4_sensors import Home, Px4Sensors, SensorNoise, gps_fields, specific_force_frd
@@ -165,7 +165,8 @@ class MultirotorPlant:
     def motor_order(self) -> list[int]:
         """Our rotor index for each PX4 motor (controls index); ValueError for a non-PX4 layout."""
         if self._motor_order is None:
-            self._motor_order = px4_motor_order(self.params)
+            p = self.params
+            self._motor_order = px4_motor_order(p.rotor_x_m, p.rotor_y_m, p.rotor_yaw_sign)
         return self._motor_order
 
     def from_px4(self, controls: Sequence[float]) -> list[float]:
@@ -223,25 +224,3 @@ class MultirotorPlant:
     def safe_input(self) -> list[float]:
         """Motors off."""
         return [0.0, 0.0, 0.0, 0.0]
-
-
-# PX4's quadrotor-x allocation for the Iris (airframe 10016), body FRD: (x, y, moment coefficient)
-PX4_QUAD_X_IRIS: tuple[tuple[float, float, float], ...] = (
-    (0.1515, 0.245, 0.05), (-0.1515, -0.1875, 0.05), (0.1515, -0.245, -0.05), (-0.1515, 0.1875, -0.05))
-
-
-def px4_motor_order(params: MultirotorParams,
-                    px4: Sequence[tuple[float, float, float]] = PX4_QUAD_X_IRIS) -> list[int]:
-    """For each PX4 motor (controls index), the index of our rotor at the same place turning the
-    same way. Raises ValueError if the layouts differ (a rotor without a PX4 counterpart)."""
-    order = []
-    for i, (x_frd, y_frd, km) in enumerate(px4):
-        x, y, _ = frd_to_flu((x_frd, y_frd, 0.0))
-        sign = -1.0 if km > 0 else 1.0  # PX4: positive = counter-clockwise; ours: +1 = clockwise
-        match = [j for j in range(4) if math.isclose(params.rotor_x_m[j], x, abs_tol=1e-6)
-                 and math.isclose(params.rotor_y_m[j], y, abs_tol=1e-6) and params.rotor_yaw_sign[j] == sign]
-        if len(match) != 1:
-            raise ValueError(f"PX4 motor {i + 1} at FRD ({x_frd}, {y_frd}) has no single counterpart in "
-                             "plant.params.rotor_x_m / rotor_y_m / rotor_yaw_sign")
-        order.append(match[0])
-    return order

@@ -93,17 +93,21 @@ def test_motors_speed_up_and_slow_down_with_their_own_time_constants() -> None:
     assert x[12] == pytest.approx(p.rotor_speed_max_rad_s * math.exp(-1), rel=1e-6)
 
 
+def order_of(p: MultirotorParams) -> list[int]:
+    return px4_motor_order(p.rotor_x_m, p.rotor_y_m, p.rotor_yaw_sign)
+
+
 def test_px4_motor_order_maps_each_px4_motor_onto_the_rotor_at_its_place() -> None:
-    assert px4_motor_order(MultirotorParams()) == [0, 1, 2, 3]  # the Iris defaults are in PX4's order
+    assert order_of(MultirotorParams()) == [0, 1, 2, 3]  # the Iris defaults are in PX4's order
     p = MultirotorParams()
     perm = [2, 0, 3, 1]  # our rotor j is PX4's motor perm[j]
     shuffled = dataclasses.replace(
         p, rotor_x_m=tuple(p.rotor_x_m[i] for i in perm), rotor_y_m=tuple(p.rotor_y_m[i] for i in perm),
         rotor_yaw_sign=tuple(p.rotor_yaw_sign[i] for i in perm))
-    order = px4_motor_order(shuffled)
+    order = order_of(shuffled)
     assert [perm[j] for j in order] == [0, 1, 2, 3]
     with pytest.raises(ValueError, match="PX4 motor 1"):
-        px4_motor_order(dataclasses.replace(p, rotor_yaw_sign=(1.0, -1.0, 1.0, 1.0)))
+        order_of(dataclasses.replace(p, rotor_yaw_sign=(1.0, -1.0, 1.0, 1.0)))
 
 
 def test_a_px4_roll_command_rolls_the_iris_right() -> None:

@@ -4,7 +4,6 @@ the geomagnetic field at PX4's home, and the pymavlink codec."""
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 import pytest
@@ -139,7 +138,9 @@ def test_codec_round_trip_garbage_and_foreign_systems() -> None:
     assert not m.fields_updated & DIFF_PRESSURE_BIT
     assert (m.xacc, m.zacc, m.xmag, m.abs_pressure) == pytest.approx((0.1, -9.8, 0.2, 955.9), rel=1e-6)
     answer = autopilot.hil_actuator_controls(4000, [0.5, 0.5, 0.5, 0.5], armed=True)
-    stream = os.urandom(64) + answer[:10]
+    noise = np.random.default_rng(5).integers(0, 256, 80).tolist()
+    garbage = bytes(b for b in noise if b not in (0xFD, 0xFE))
+    stream = garbage + answer[:10]  # no start byte in the garbage: nothing of it can swallow the message
     assert sim.parse(stream) == []  # garbage, then half a message
     (a,) = sim.parse(answer[10:])  # the rest arrives: one whole message
     assert a.time_usec == 4000 and a.mode == 129 and a.flags == 1 and list(a.controls[:4]) == [0.5] * 4
