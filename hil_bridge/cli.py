@@ -66,7 +66,11 @@ def _node(args: argparse.Namespace, role: str) -> int:
     cpu = args.cpu if args.cpu is not None else node_cfg.cpu
     if not args.quiet:
         print(f"{role}: {'binding' if role == 'plant' else 'connecting to'} {endpoint}", flush=True)
-    run = run_plant if role == "plant" else run_controller
+    if cfg.link.transport == "mavlink":
+        from hil_bridge import px4
+        run = px4.run_plant if role == "plant" else px4.run_controller
+    else:
+        run = run_plant if role == "plant" else run_controller
     outcome = run(cfg, endpoint, out, cpu)
     if outcome.code:
         print(f"{role}: {outcome.reason}", file=sys.stderr)

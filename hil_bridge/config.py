@@ -57,6 +57,8 @@ class RunSection:
 
 @dataclass(frozen=True)
 class LinkSection:
+    transport: str = field(default="zmq", metadata={"choices": ("zmq", "mavlink")})
+    """``zmq``: our frames; ``mavlink``: PX4's simulator interface (the plant listens on TCP)."""
     endpoint: str = "auto"
     """ZeroMQ endpoint the plant binds and the controller connects to; ``auto`` picks a private
     ``ipc://`` path per run (for ``hil run``) or ``ipc:///tmp/hil-<run.name>.sock`` (one node)."""

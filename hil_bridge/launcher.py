@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -56,6 +57,12 @@ def write_config(cfg: Config, run_dir: Path) -> Path:
 def auto_endpoint(cfg: Config, private: bool) -> str:
     if cfg.link.endpoint != "auto":
         return cfg.link.endpoint
+    if cfg.link.transport == "mavlink":  # PX4's port for a lone plant; a free loopback port for hil run
+        if not private:
+            return "tcp:127.0.0.1:4560"
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", 0))
+            return f"tcp:127.0.0.1:{probe.getsockname()[1]}"
     if private:
         fd, path = tempfile.mkstemp(prefix="hil-", suffix=".sock")
         os.close(fd)

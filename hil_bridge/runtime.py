@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from hil_bridge.chains import CommandIn, CommandOut, MeasureIn, MeasureOut
+from hil_bridge.chains import CommandIn, CommandOut, CommandSpec, MeasureIn, MeasureOut
 from hil_bridge.clock import PlacementError, apply_placement, wait_until
 from hil_bridge.config import Config
 from hil_bridge.constants import NS_PER_S
@@ -119,7 +119,10 @@ class ControllerCore:
         law = self.law
         self.measure_in = MeasureIn([cfg.measure[n] for n in law.inputs.names], cfg.profile, cfg.link.up,
                                     cfg.substeps, cfg.plant.rate_hz, rngs[3])
-        self.command_out = CommandOut([cfg.command[n] for n in law.outputs.names], cfg.profile)
+        # Commands that are not the plant's inputs (over MAVLink our controller mixes its U1..U4
+        # to PX4's motor outputs) have no chain of their own: ideal.
+        self.command_out = CommandOut([cfg.command.get(n, CommandSpec()) for n in law.outputs.names],
+                                      cfg.profile)
         self.columns = (_CLOCK + SignalTable.of(("compute_ns", "ns"))
                         + law.inputs + law.references + law.outputs)
         self.groups = {"groups": {"inputs": law.inputs.names, "references": law.references.names,
@@ -149,6 +152,8 @@ class ControllerCore:
 def check_cores(cfg: Config) -> None:
     """Build both cores once, so that a plugin's own checks fail before anything starts."""
     p, c = PlantCore(cfg), ControllerCore(cfg)
+    if cfg.link.transport == "mavlink":
+        return  # our controller mixes its commands to PX4's motor outputs (hil_bridge/px4.py)
     for table, other, what in ((p.model.outputs, c.law.inputs, "plant outputs / controller inputs"),
                                (c.law.outputs, p.model.inputs, "controller outputs / plant inputs")):
         diff = table.difference(other.to_wire())

@@ -1,0 +1,323 @@
+"""PX4's simulator interface over MAVLink: the plant node serves it; our controller can play the
+autopilot's side, so the path PX4 takes is flown end to end without PX4.
+
+The plant listens on TCP (PX4 connects as the client, to port 4560 + instance). Each step it
+sends HIL_STATE_QUATERNION, HIL_GPS (at ``gps_rate_hz``) and HIL_SENSOR, the trigger. Until the
+first HIL_ACTUATOR_CONTROLS it free-runs, paced at real time. From then on it is in lockstep:
+it waits for the answer whose ``time_usec`` equals the step's, then advances one step. Every
+message both ways goes into ``mavlink.tlog`` (pymavlink's log format: a big-endian microsecond
+timestamp, then the message), which ``mavlogdump.py`` reads.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+
+from hil_bridge.config import Config
+from hil_bridge.constants import NS_PER_S
+from hil_bridge.frames import (
+    ENU_TO_NED,
+    FLU_TO_FRD,
+    euler_rates,
+    euler_zyx,
+    frd_to_flu,
+    rotation_from_quaternion,
+)
+from hil_bridge.link import EndpointError, Interrupted, PeerLost
+from hil_bridge.mavlink import MavlinkCodec, px4_motor_order
+from hil_bridge.records import EventLog, Recorder
+from hil_bridge.runtime import (
+    CONTROLLER_TIMING,
+    PLANT_TIMING,
+    ControllerCore,
+    Diverged,
+    Outcome,
+    PlantCore,
+    StopFlag,
+)
+
+EARTH_RADIUS_M = 6_378_137.0
+SIM_COMPONENT = 51
+AUTOPILOT_SYSTEM = 1
+
+
+def tcp_address(endpoint: str) -> tuple[str, int]:
+    """``tcp:HOST:PORT`` or ``tcpin:HOST:PORT`` (pymavlink's grammar) -> (host, port)."""
+    kind, _, rest = endpoint.partition(":")
+    host, _, port = rest.rpartition(":")
+    if kind not in ("tcp", "tcpin") or not port.isdigit():
+        raise EndpointError(f"endpoint {endpoint}: expected tcp:HOST:PORT (PX4 uses tcp:127.0.0.1:4560)")
+    return host or "0.0.0.0", int(port)
+
+
+class Tlog:
+    def __init__(self, path: Path) -> None:
+        self.file: BinaryIO = open(path, "wb")
+
+    def write(self, message: bytes) -> None:
+        self.file.write(struct.pack(">Q", int(time.time() * 1e6)) + message)
+
+    def close(self) -> None:
+        self.file.close()
+
+
+class MavStream:
+    """One TCP connection carrying MAVLink, every message logged."""
+
+    def __init__(self, sock: socket.socket, codec: MavlinkCodec, tlog: Tlog, stop: StopFlag,
+                 peer: str) -> None:
+        self.sock, self.codec, self.tlog, self.stop, self.peer = sock, codec, tlog, stop, peer
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.pending: list[Any] = []
+
+    def send(self, *messages: bytes) -> None:
+        try:
+            self.sock.sendall(b"".join(messages))
+        except OSError as exc:
+            raise PeerLost(f"the {self.peer} closed the connection ({exc.strerror})") from None
+        for m in messages:
+            self.tlog.write(m)
+
+    def next(self, deadline_ns: int) -> Any | None:
+        """The next message, or None when the deadline passes."""
+        while not self.pending:
+            if self.stop.set:
+                raise Interrupted("interrupted")
+            remaining = (deadline_ns - time.monotonic_ns()) / NS_PER_S
+            if remaining <= 0:
+                return None
+            self.sock.settimeout(min(remaining, 0.2))
+            try:
+                data = self.sock.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError as exc:
+                raise PeerLost(f"the {self.peer} closed the connection ({exc.strerror})") from None
+            if not data:
+                raise PeerLost(f"the {self.peer} closed the connection")
+            for m in self.codec.parse(data):
+                self.tlog.write(bytes(m.get_msgbuf()))
+                self.pending.append(m)
+        return self.pending.pop(0)
+
+
+def _shell(role: str, cfg: Config, out_dir: Path, loop: Any, rec: Recorder, on_fault: Any) -> Outcome:
+    events = EventLog(out_dir / "events.jsonl", role)
+    out = Outcome(role)
+    stop = StopFlag()
+    stop.install()
+    tlog = Tlog(out_dir / f"{role}.tlog")
+    events.emit("started", transport="mavlink")
+    try:
+        loop(out, stop, tlog, events)
+    except (PeerLost, Interrupted, EndpointError, Diverged) as exc:
+        out.code, out.reason = exc.exit_code, str(exc)
+        on_fault(out.reason)
+        events.emit("stopped", reason=out.reason, tick=out.ticks)
+    finally:
+        tlog.close()
+        rec.close()
+        out.write(out_dir)
+        events.emit("exit", code=out.code, reason=out.reason, ticks=out.ticks, wall_s=out.wall_s)
+    return out
+
+
+def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
+    """Serve PX4's simulator interface with the configured plant (which must offer px4_sample)."""
+    core = PlantCore(cfg)
+    model = core.model
+    if not hasattr(model, "px4_sample"):
+        raise EndpointError(f"plant.model {cfg.plant.model!r} cannot serve PX4 (it has no px4_sample); "
+                            "use multirotor")
+    rec = Recorder(out_dir / "plant", core.columns, PLANT_TIMING, core.groups)
+    rate = cfg.run.control_rate_hz
+    gps_every = max(1, round(rate / model.px4.gps_rate_hz))
+    state: dict[str, Any] = {"x": model.initial_state(), "tick": 0}
+
+    def loop(out: Outcome, stop: StopFlag, tlog: Tlog, events: EventLog) -> None:
+        host, port = tcp_address(endpoint)
+        server = socket.socket()
+        server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            server.bind((host, port))
+        except OSError as exc:
+            raise EndpointError(f"cannot listen on {endpoint}: {exc.strerror}") from None
+        server.listen(1)
+        give_up = time.monotonic() + cfg.link.connect_timeout_s
+        conn = None
+        while conn is None:
+            if stop.set:
+                raise Interrupted("interrupted before the autopilot connected")
+            if time.monotonic() > give_up:
+                raise PeerLost(f"no autopilot connected to {endpoint} within "
+                               f"{cfg.link.connect_timeout_s:g} s")
+            server.settimeout(0.2)
+            try:
+                conn, _ = server.accept()
+            except TimeoutError:
+                continue
+        server.close()
+        events.emit("connected", peer="autopilot")
+        stream = MavStream(conn, MavlinkCodec(1, SIM_COMPONENT, peer_system_id=AUTOPILOT_SYSTEM), tlog, stop,
+                           "autopilot")
+        x, u = state["x"], model.safe_input()
+        lockstep = False
+        t0 = time.perf_counter()
+        start_ns = time.monotonic_ns()
+        try:
+            for k in range(cfg.run.ticks):
+                t_usec = k * 1_000_000 // rate
+                s = model.px4_sample(x, u)
+                codec = stream.codec
+                sensor = s["sensor"]
+                msgs = [codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["gps"],
+                                                   s["accel_frd_mg"])]
+                if k % gps_every == 0:
+                    msgs.append(codec.hil_gps(t_usec, s["gps"]))
+                msgs.append(codec.hil_sensor(t_usec, sensor["accel_frd"], sensor["gyro_frd"],
+                                             sensor["mag_frd_gauss"], sensor["abs_pressure_hpa"],
+                                             sensor["pressure_alt_m"], sensor["temperature_c"]))
+                sent = time.monotonic_ns()
+                stream.send(*msgs)
+                # Free-run: wait at most until the next step's wall time. Lockstep: for this answer.
+                if lockstep:
+                    deadline = sent + int(cfg.link.timeout_s * NS_PER_S)
+                else:
+                    deadline = start_ns + (k + 1) * NS_PER_S // rate
+                answer = None
+                while answer is None:
+                    m = stream.next(deadline)
+                    if m is None:
+                        if lockstep:
+                            raise PeerLost(f"no HIL_ACTUATOR_CONTROLS for step {k} within "
+                                           f"{cfg.link.timeout_s:g} s")
+                        break
+                    if m.get_type() != "HIL_ACTUATOR_CONTROLS":
+                        continue
+                    if lockstep and m.time_usec != t_usec:
+                        stream.codec.counters["stale" if m.time_usec < t_usec else "early"] += 1
+                        continue
+                    answer = m
+                if answer is not None:
+                    if not lockstep:
+                        events.emit("lockstep", tick=k)
+                    lockstep = True
+                    u = model.from_px4(list(answer.controls[:4]))
+                    core.inbound(k, u)
+                elif not lockstep:
+                    core.inbound(k, u)
+                rtt = time.monotonic_ns() - sent if answer is not None else -1
+                timeline = core.timeline(k)
+                rec.write(core.row(k, x, timeline[0][1], 0, rtt, 0 if answer is not None else 1))
+                x = core.advance(x, timeline, k)
+                state["x"], state["tick"] = x, k + 1
+                out.ticks = k + 1
+        finally:
+            out.wall_s = time.perf_counter() - t0
+            out.frames = dict(stream.codec.counters)
+            conn.close()  # PX4's clock is ours: closing is how it learns we stopped
+
+    def on_fault(reason: str) -> None:
+        rec.write(core.row(state["tick"], state["x"], model.safe_input()))
+
+    return _shell("plant", cfg, out_dir, loop, rec, on_fault)
+
+
+def measurement_from_state(msg: Any, home: dict[str, float]) -> list[float]:
+    """Our 12 measured signals (ENU/FLU, Euler angles and rates) from HIL_STATE_QUATERNION."""
+    r_ned_frd = rotation_from_quaternion(*msg.attitude_quaternion)
+    phi, theta, psi = euler_zyx(ENU_TO_NED @ r_ned_frd @ FLU_TO_FRD)
+    p, q, r = frd_to_flu((msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+    lat0 = math.radians(home["lat_deg"])
+    north = math.radians(msg.lat / 1e7 - home["lat_deg"]) * EARTH_RADIUS_M
+    east = math.radians(msg.lon / 1e7 - home["lon_deg"]) * EARTH_RADIUS_M * math.cos(lat0)
+    up = msg.alt / 1000 - home["alt_m"]
+    return [east, north, up, phi, theta, psi, msg.vy / 100, msg.vx / 100, -msg.vz / 100,
+            *euler_rates(phi, theta, p, q, r)]
+
+
+class LayoutMixer:
+    """Our laws' (U1, U2, U3, U4) as per-rotor commands for the airframe's layout, in PX4 order:
+    thrust U1, torques (l U2, l U3, U4), solved for each rotor's thrust, then command =
+    sqrt(F / b) / w_max. The airframe is read from the shared configuration's plant section (an
+    autopilot knows its airframe)."""
+
+    def __init__(self, plant_params: dict[str, Any], arm_length_m: float) -> None:
+        xs, ys, ss = plant_params["rotor_x_m"], plant_params["rotor_y_m"], plant_params["rotor_yaw_sign"]
+        k = plant_params["moment_coeff_m"]
+        self.inv = np.linalg.inv(np.array([[1.0] * 4, ys, [-x for x in xs], [k * s for s in ss]]))
+        self.b, self.w_max = plant_params["thrust_coeff_n_s2"], plant_params["rotor_speed_max_rad_s"]
+        self.l = arm_length_m
+        self.order = px4_motor_order(xs, ys, ss)
+
+    def __call__(self, u: Sequence[float]) -> list[float]:
+        forces = self.inv @ np.array([u[0], u[1] * self.l, u[2] * self.l, u[3]])
+        ours = [min(1.0, math.sqrt(max(f, 0.0) / self.b) / self.w_max) for f in forces]
+        return [ours[rotor] for rotor in self.order]
+
+
+def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
+    """Our controller as the autopilot: answer each HIL_SENSOR with one HIL_ACTUATOR_CONTROLS."""
+    core = ControllerCore(cfg)
+    rec = Recorder(out_dir / "controller", core.columns, CONTROLLER_TIMING, core.groups)
+    plant = cfg.resolved["plant"]
+    mixer = LayoutMixer(plant["params"], cfg.controller.parts["vehicle"].arm_length_m)
+    home = plant["px4"]["home"]
+    rate = cfg.run.control_rate_hz
+
+    def loop(out: Outcome, stop: StopFlag, tlog: Tlog, events: EventLog) -> None:
+        host, port = tcp_address(endpoint)
+        give_up = time.monotonic() + cfg.link.connect_timeout_s
+        while True:  # PX4 retries its connection too
+            try:
+                target = (host if host != "0.0.0.0" else "127.0.0.1", port)
+                sock = socket.create_connection(target, timeout=1.0)
+                break
+            except OSError:
+                if stop.set:
+                    raise Interrupted("interrupted before the simulator answered") from None
+                if time.monotonic() > give_up:
+                    raise PeerLost(f"no simulator listening on {endpoint} within "
+                                   f"{cfg.link.connect_timeout_s:g} s") from None
+                time.sleep(0.05)
+        stream = MavStream(sock, MavlinkCodec(AUTOPILOT_SYSTEM, 1, peer_system_id=1), tlog, stop, "simulator")
+        stream.send(stream.codec.heartbeat())  # once, as PX4 does
+        latest = None
+        t0 = time.perf_counter()
+        try:
+            while out.ticks < cfg.run.ticks:
+                m = stream.next(time.monotonic_ns() + int(cfg.link.timeout_s * NS_PER_S))
+                if m is None:
+                    raise PeerLost(f"no HIL_SENSOR within {cfg.link.timeout_s:g} s")
+                kind = m.get_type()
+                if kind == "HIL_STATE_QUATERNION":
+                    latest = m
+                if kind != "HIL_SENSOR" or latest is None:
+                    continue
+                begin = time.monotonic_ns()
+                tick = round(m.time_usec * rate / 1_000_000)
+                u, row = core.step(tick, measurement_from_state(latest, home))
+                stream.send(stream.codec.hil_actuator_controls(m.time_usec, mixer(u), armed=True))
+                row[2] = time.monotonic_ns() - begin
+                rec.write(row)
+                out.ticks = tick + 1
+        finally:
+            out.wall_s = time.perf_counter() - t0
+            out.frames = dict(stream.codec.counters)
+            sock.close()
+
+    def on_fault(reason: str) -> None:
+        pass
+
+    return _shell("controller", cfg, out_dir, loop, rec, on_fault)
+
+
+
