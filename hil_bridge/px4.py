@@ -178,7 +178,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 s = model.px4_sample(x, u)
                 codec = stream.codec
                 sensor = s["sensor"]
-                msgs = [codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["gps"],
+                msgs = [codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["truth"],
                                                    s["accel_frd_mg"])]
                 if k % gps_every == 0:
                     msgs.append(codec.hil_gps(t_usec, s["gps"]))

@@ -61,7 +61,7 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
             link["lateness"] = metrics.percentiles_us(late)
         if ctrl is not None and "compute_ns" in ctrl.columns and len(ctrl) >= len(p):
             compute = ctrl.data[:len(p), ctrl.columns.index("compute_ns")]
-            link["transport"] = metrics.percentiles_us(np.where(rtt >= 0, rtt - compute, -1.0))
+            link["wire"] = metrics.percentiles_us(np.where(rtt >= 0, rtt - compute, -1.0))
         out["link"] = link
     if mode != "offline":
         out["link"]["frames"] = {r: n.get("frames", {}) for r, n in nodes.items()}

@@ -185,9 +185,14 @@ class MultirotorPlant:
             accel_enu = [0.0, 0.0, 0.0]  # resting on the ground
         r_ned_frd = ENU_TO_NED @ rotation_zyx(x[3], x[4], x[5]) @ FLU_TO_FRD
         sf = specific_force_frd(accel_enu, x[3], x[4], x[5])
+        n = self.px4.noise
+        noisy = [x[0] + n.gps_horizontal_m * float(self._rng.standard_normal()),
+                 x[1] + n.gps_horizontal_m * float(self._rng.standard_normal()),
+                 x[2] + n.gps_vertical_m * float(self._rng.standard_normal())]
         return {
             "sensor": self._sensors.sample(x, accel_enu),
-            "gps": gps_fields(self.px4.home, x[0:3], x[6:9]),
+            "gps": gps_fields(self.px4.home, noisy, x[6:9]),
+            "truth": gps_fields(self.px4.home, x[0:3], x[6:9]),
             "quaternion": quaternion_wxyz(r_ned_frd),
             "rates_frd": flu_to_frd(body_rates(x[3], x[4], x[9], x[10], x[11])),
             "accel_frd_mg": tuple(round(a / GRAVITY_M_S2 * 1000) for a in sf),

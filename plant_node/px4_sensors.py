@@ -53,8 +53,10 @@ class SensorNoise:
     accel_density_m_s2_rthz: float = field(default=4.0e-3, metadata={"min": 0.0})
     mag_gauss: float = field(default=1.0e-3, metadata={"min": 0.0})
     baro_hpa: float = field(default=0.01, metadata={"min": 0.0})
-    gps_horizontal_m: float = field(default=0.3, metadata={"min": 0.0})
-    gps_vertical_m: float = field(default=0.5, metadata={"min": 0.0})
+    gps_horizontal_m: float = field(default=0.0, metadata={"min": 0.0})
+    """White noise on HIL_GPS's position (0 by default: PX4 checks the GPS for drift, and white
+    noise at 10 Hz reads as metres per second of it)."""
+    gps_vertical_m: float = field(default=0.0, metadata={"min": 0.0})
 
 
 def field_ned_gauss(home: Home) -> tuple[float, float, float]:

@@ -217,7 +217,7 @@ def test_two_nodes_over_tcp_loopback(tmp_path: Path, procs: Processes) -> None:
     assert r.returncode == 0, r.stderr
     s = summary(run)
     assert s["ticks"] == 2000 and set(s["metrics"]) == {"x", "y", "z", "psi"}
-    assert s["link"]["rtt"]["n"] == 2000 and s["link"]["transport"]["n"] == 2000
+    assert s["link"]["rtt"]["n"] == 2000 and s["link"]["wire"]["n"] == 2000
     offline = tmp_path / "offline"
     assert hil("sim", str(QUAD), "--out", str(offline), *SHORT).returncode == 0
     assert hil("compare", str(offline), str(run), "--exact").returncode == 0

@@ -37,7 +37,7 @@ def test_ground_truth_survives_the_trip_through_hil_state_quaternion() -> None:
     x = [3.0, -2.0, 5.0, 0.1, -0.2, 1.0, 1.5, -0.5, 0.3, 0.05, -0.04, 0.2] + [600.0] * 4
     s = plant.px4_sample(x, [0.7] * 4)
     sim, ap = MavlinkCodec(1, 51), MavlinkCodec(1, 1)
-    wire = sim.hil_state_quaternion(0, s["quaternion"], s["rates_frd"], s["gps"], s["accel_frd_mg"])
+    wire = sim.hil_state_quaternion(0, s["quaternion"], s["rates_frd"], s["truth"], s["accel_frd_mg"])
     (msg,) = ap.parse(wire)
     y = measurement_from_state(msg, {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0})
     assert y[0:3] == pytest.approx(x[0:3], abs=0.012)
