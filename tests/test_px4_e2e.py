@@ -109,3 +109,45 @@ def test_garbage_and_foreign_systems_on_the_port_are_counted(tmp_path: Path, pro
     frames = json.loads((out / "plant.node.json").read_text())["frames"]
     assert frames.get("foreign") == 1 and frames.get("bad_crc_or_garbage", 0) >= 2
     assert len(load_record(out / "plant")) == 125  # every step ran, motors off, on the ground
+
+
+def px4_like_autopilot(port: int, steps: int, thrust: float) -> list[int]:
+    """Behaves as PX4 does on this interface, written with pymavlink's mavutil alone: connects
+    as the client, sends one heartbeat, answers each HIL_SENSOR with one HIL_ACTUATOR_CONTROLS of
+    the same time_usec (armed, lockstep), and drops the connection after ``steps`` answers."""
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=1, source_component=1,
+                                              dialect="common", retries=0)
+            break
+        except OSError:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+    conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+    answered = []
+    while len(answered) < steps:
+        m = conn.recv_match(type="HIL_SENSOR", blocking=True, timeout=10)
+        assert m is not None, "the simulator went silent"
+        conn.mav.hil_actuator_controls_send(m.time_usec, [thrust] * 4 + [0.0] * 12, 129, 1)
+        answered.append(m.time_usec)
+    conn.close()
+    return answered
+
+
+def test_a_px4_like_autopilot_drives_the_plant_in_lockstep(tmp_path: Path, procs: Processes) -> None:
+    """An independent pymavlink autopilot at 1.1 times the hover command: the plant steps once
+    per answer (lockstep), climbs, and stops with exit 3 when the autopilot hangs up, its record
+    and tlog kept."""
+    port, out = free_port(), tmp_path / "plant"
+    plant = procs.start("plant", str(MAV), "--endpoint", f"tcp:127.0.0.1:{port}", "--out", str(out),
+                        "--set", "run.duration_s=600.0", "--set", "link.timeout_s=1.0")
+    hover = MultirotorParams().hover_command()
+    answered = px4_like_autopilot(port, 500, 1.1 * hover)
+    _, err = plant.communicate(timeout=30)
+    assert plant.returncode == 3 and "autopilot closed the connection" in err
+    assert answered == [k * 4000 for k in range(500)]  # every step, in order, none skipped
+    rec = load_record(out / "plant")
+    assert len(rec) >= 500 and rec["z"][499] > 0.1  # it flew on the autopilot's commands
+    assert rec["m1"][-1] == 0.0  # and its last row is the safe state
+    assert (out / "plant.tlog").stat().st_size > 100_000
