@@ -21,8 +21,10 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from hil_bridge.clock import PlacementError, apply_placement
 from hil_bridge.config import Config
 from hil_bridge.constants import NS_PER_S
+from hil_bridge.exits import Exit
 from hil_bridge.frames import (
     ENU_TO_NED,
     FLU_TO_FRD,
@@ -109,11 +111,20 @@ class MavStream:
         return self.pending.pop(0)
 
 
-def _shell(role: str, cfg: Config, out_dir: Path, loop: Any, rec: Recorder, on_fault: Any) -> Outcome:
+def _shell(role: str, cfg: Config, out_dir: Path, cpu: int, loop: Any, rec: Recorder,
+           on_fault: Any) -> Outcome:
     events = EventLog(out_dir / "events.jsonl", role)
     out = Outcome(role)
     stop = StopFlag()
     stop.install()
+    node_cfg = cfg.plant if role == "plant" else cfg.controller
+    try:
+        out.extra["placement"] = apply_placement(role, cpu, node_cfg.rt_priority)
+    except PlacementError as exc:
+        out.code, out.reason = int(Exit.CONFIG), str(exc)
+        rec.close()
+        out.write(out_dir)
+        return out
     tlog = Tlog(out_dir / f"{role}.tlog")
     events.emit("started", transport="mavlink")
     try:
@@ -228,7 +239,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
     def on_fault(reason: str) -> None:
         rec.write(core.row(state["tick"], state["x"], model.safe_input()))
 
-    return _shell("plant", cfg, out_dir, loop, rec, on_fault)
+    return _shell("plant", cfg, out_dir, cpu, loop, rec, on_fault)
 
 
 def measurement_from_state(msg: Any, home: dict[str, float]) -> list[float]:
@@ -317,7 +328,6 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
     def on_fault(reason: str) -> None:
         pass
 
-    return _shell("controller", cfg, out_dir, loop, rec, on_fault)
-
+    return _shell("controller", cfg, out_dir, cpu, loop, rec, on_fault)
 
 

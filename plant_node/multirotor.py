@@ -38,7 +38,7 @@ from hil_bridge.mavlink import px4_motor_order
 from hil_bridge.signals import SignalTable
 from plant_node.integrators import INTEGRATORS, Derivatives
 from plant_node.px4_sensors import Home, Px4Sensors, SensorNoise, gps_fields, specific_force_frd
-from plant_node.quadrotor import QuadrotorInitial, QuadrotorPlant
+from plant_node.quadrotor import QuadrotorInitial, QuadrotorPlant, euler_coefficients
 
 POS = {"min_exclusive": 0.0}
 NONNEG = {"min": 0.0}
@@ -86,12 +86,8 @@ class MultirotorParams:
 
 def make_derivatives(p: MultirotorParams) -> Derivatives:
     """``f(t, x, w_cmd) -> x'`` for the state layout of :class:`QuadrotorPlant`."""
-    ix, iy, iz = p.inertia_x_kg_m2, p.inertia_y_kg_m2, p.inertia_z_kg_m2
-    a1, a2, a3 = (iy - iz) / ix, -p.rot_friction_x_n_m_s2 / ix, -p.rotor_inertia_kg_m2 / ix
-    a4, a5, a6 = (iz - ix) / iy, -p.rot_friction_y_n_m_s2 / iy, p.rotor_inertia_kg_m2 / iy
-    a7, a8 = (ix - iy) / iz, -p.rot_friction_z_n_m_s2 / iz
-    m = p.mass_kg
-    a9, a10, a11 = -p.trans_drag_x_n_s_m / m, -p.trans_drag_y_n_s_m / m, -p.trans_drag_z_n_s_m / m
+    a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11 = euler_coefficients(p)
+    ix, iy, iz, m = p.inertia_x_kg_m2, p.inertia_y_kg_m2, p.inertia_z_kg_m2, p.mass_kg
     b, k, g = p.thrust_coeff_n_s2, p.moment_coeff_m, GRAVITY_M_S2
     xs, ys, ss = p.rotor_x_m, p.rotor_y_m, p.rotor_yaw_sign
     up, down = 1.0 / p.motor_tau_up_s, 1.0 / p.motor_tau_down_s

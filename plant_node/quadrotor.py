@@ -72,18 +72,25 @@ class QuadrotorInitial:
     """Start with every rotor at the hover speed (else at rest)."""
 
 
+def euler_coefficients(p: Any) -> tuple[float, ...]:
+    """(a1, ..., a11) of the reference's model from a parameter set with the usual field names
+    (inertias, rotor inertia, rotational friction, translational drag, mass)."""
+    ix, iy, iz = p.inertia_x_kg_m2, p.inertia_y_kg_m2, p.inertia_z_kg_m2
+    m = p.mass_kg
+    return ((iy - iz) / ix, -p.rot_friction_x_n_m_s2 / ix, -p.rotor_inertia_kg_m2 / ix,
+            (iz - ix) / iy, -p.rot_friction_y_n_m_s2 / iy, p.rotor_inertia_kg_m2 / iy,
+            (ix - iy) / iz, -p.rot_friction_z_n_m_s2 / iz,
+            -p.trans_drag_x_n_s_m / m, -p.trans_drag_y_n_s_m / m, -p.trans_drag_z_n_s_m / m)
+
+
 def make_derivatives(p: QuadrotorParams) -> Derivatives:
     """The model as a pure function ``f(t, x, w_cmd) -> x'`` with the parameters bound.
 
     ``x`` is laid out as ``QuadrotorPlant.state``; ``w_cmd`` holds the four rotor speed commands
     (rad/s), already clipped by the mixer.
     """
-    ix, iy, iz = p.inertia_x_kg_m2, p.inertia_y_kg_m2, p.inertia_z_kg_m2
-    a1, a2, a3 = (iy - iz) / ix, -p.rot_friction_x_n_m_s2 / ix, -p.rotor_inertia_kg_m2 / ix
-    a4, a5, a6 = (iz - ix) / iy, -p.rot_friction_y_n_m_s2 / iy, p.rotor_inertia_kg_m2 / iy
-    a7, a8 = (ix - iy) / iz, -p.rot_friction_z_n_m_s2 / iz
-    m = p.mass_kg
-    a9, a10, a11 = -p.trans_drag_x_n_s_m / m, -p.trans_drag_y_n_s_m / m, -p.trans_drag_z_n_s_m / m
+    a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11 = euler_coefficients(p)
+    ix, iy, iz, m = p.inertia_x_kg_m2, p.inertia_y_kg_m2, p.inertia_z_kg_m2, p.mass_kg
     b1, b2, b3 = p.arm_length_m / ix, p.arm_length_m / iy, 1.0 / iz
     b, d, g, inv_tau = p.thrust_coeff_n_s2, p.drag_coeff_n_m_s2, GRAVITY_M_S2, 1.0 / p.motor_tau_s
     cos, sin = math.cos, math.sin
