@@ -164,22 +164,25 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
         server.listen(1)
         give_up = time.monotonic() + cfg.link.connect_timeout_s
         conn = None
-        while conn is None:
-            if stop.set:
-                raise Interrupted("interrupted before the autopilot connected")
-            if time.monotonic() > give_up:
-                raise PeerLost(f"no autopilot connected to {endpoint} within "
-                               f"{cfg.link.connect_timeout_s:g} s")
-            server.settimeout(0.2)
-            try:
-                conn, _ = server.accept()
-            except TimeoutError:
-                continue
-        server.close()
+        try:
+            while conn is None:
+                if stop.set:
+                    raise Interrupted("interrupted before the autopilot connected")
+                if time.monotonic() > give_up:
+                    raise PeerLost(f"no autopilot connected to {endpoint} within "
+                                   f"{cfg.link.connect_timeout_s:g} s")
+                server.settimeout(0.2)
+                try:
+                    conn, _ = server.accept()
+                except TimeoutError:
+                    continue
+        finally:
+            server.close()
         events.emit("connected", peer="autopilot")
         stream = MavStream(conn, MavlinkCodec(1, SIM_COMPONENT, peer_system_id=AUTOPILOT_SYSTEM), tlog, stop,
                            "autopilot")
         x, u = state["x"], model.safe_input()
+        codec = stream.codec
         lockstep = False
         t0 = time.perf_counter()
         start_ns = time.monotonic_ns()
@@ -187,7 +190,6 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
             for k in range(cfg.run.ticks):
                 t_usec = k * 1_000_000 // rate
                 s = model.px4_sample(x, u)
-                codec = stream.codec
                 sensor = s["sensor"]
                 msgs = [codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["truth"],
                                                    s["accel_frd_mg"])]
@@ -214,17 +216,15 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                     if m.get_type() != "HIL_ACTUATOR_CONTROLS":
                         continue
                     if lockstep and m.time_usec != t_usec:
-                        stream.codec.counters["stale" if m.time_usec < t_usec else "early"] += 1
+                        codec.counters["stale" if m.time_usec < t_usec else "early"] += 1
                         continue
                     answer = m
-                if answer is not None:
+                if answer is not None:  # (in lockstep there always is one, or we raised)
                     if not lockstep:
                         events.emit("lockstep", tick=k)
                     lockstep = True
                     u = model.from_px4(list(answer.controls[:4]))
-                    core.inbound(k, u)
-                elif not lockstep:
-                    core.inbound(k, u)
+                core.inbound(k, u)  # free-running without an answer: the last command holds
                 rtt = time.monotonic_ns() - sent if answer is not None else -1
                 timeline = core.timeline(k)
                 rec.write(core.row(k, x, timeline[0][1], 0, rtt, 0 if answer is not None else 1))
@@ -233,7 +233,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 out.ticks = k + 1
         finally:
             out.wall_s = time.perf_counter() - t0
-            out.frames = dict(stream.codec.counters)
+            out.frames = dict(codec.counters)
             conn.close()  # PX4's clock is ours: closing is how it learns we stopped
 
     def on_fault(reason: str) -> None:
