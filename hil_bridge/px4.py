@@ -21,7 +21,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from hil_bridge.clock import PlacementError, apply_placement
+from hil_bridge.clock import PlacementError, apply_placement, wait_until
 from hil_bridge.config import Config
 from hil_bridge.constants import NS_PER_S
 from hil_bridge.exits import Exit
@@ -142,7 +142,9 @@ def _shell(role: str, cfg: Config, out_dir: Path, cpu: int, loop: Any, rec: Reco
 
 
 def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
-    """Serve PX4's simulator interface with the configured plant (which must offer px4_sample)."""
+    """Serve PX4's simulator interface with the configured plant (which must offer px4_sample):
+    as fast as the autopilot answers (lockstep mode), or each step paced at its wall-clock time
+    (realtime mode), the lateness recorded."""
     core = PlantCore(cfg)
     model = core.model
     if not hasattr(model, "px4_sample"):
@@ -187,8 +189,10 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
         t0 = time.perf_counter()
         start_ns = time.monotonic_ns()
         try:
+            paced = cfg.run.mode == "realtime"
             for k in range(cfg.run.ticks):
                 t_usec = k * 1_000_000 // rate
+                lateness = wait_until(start_ns + k * NS_PER_S // rate, cfg.run.spin_us * 1000) if paced else 0
                 s = model.px4_sample(x, u)
                 sensor = s["sensor"]
                 msgs = [codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["truth"],
@@ -227,7 +231,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 core.inbound(k, u)  # free-running without an answer: the last command holds
                 rtt = time.monotonic_ns() - sent if answer is not None else -1
                 timeline = core.timeline(k)
-                rec.write(core.row(k, x, timeline[0][1], 0, rtt, 0 if answer is not None else 1))
+                rec.write(core.row(k, x, timeline[0][1], lateness, rtt, 0 if answer is not None else 1))
                 x = core.advance(x, timeline, k)
                 state["x"], state["tick"] = x, k + 1
                 out.ticks = k + 1

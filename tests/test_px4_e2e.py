@@ -151,3 +151,12 @@ def test_a_px4_like_autopilot_drives_the_plant_in_lockstep(tmp_path: Path, procs
     assert len(rec) >= 500 and rec["z"][499] > 0.1  # it flew on the autopilot's commands
     assert rec["m1"][-1] == 0.0  # and its last row is the safe state
     assert (out / "plant.tlog").stat().st_size > 100_000
+
+
+def test_realtime_mode_paces_the_steps_at_the_wall_clock(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    r = hil("run", str(MAV), "--out", str(run), "--mode", "realtime", "--set", "run.duration_s=1.0")
+    assert r.returncode == 0, r.stderr
+    s = json.loads((run / "summary.json").read_text())
+    assert s["ticks"] == 250 and s["link"]["lateness"]["n"] == 250
+    assert s["wall_s"] >= 0.99  # 250 steps of 4 ms cannot take less than about 1 s
