@@ -10,9 +10,9 @@ process pool. A run that diverges costs :data:`DIVERGED_COST`.
 from __future__ import annotations
 
 import copy
-import csv
 import math
 import multiprocessing
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -180,12 +180,17 @@ def write_result(cfg: Config, config_path: Path, keys: Sequence[str], best: Sequ
     body["run"]["name"] = out_cfg.stem
     header = (f"# Tuned by `hil tune {config_path}` ({method}, seed {cfg.tune.seed}): cost {cost:.6g}\n"
               f"# after {len(history) - 1} iterations; history in {out_hist.name}.\n")
-    out_cfg.write_text(header + tomli_w.dumps(body))
-    with open(out_hist, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["iteration", "best_cost"])
-        w.writerows(enumerate(history))
+    # Written whole or not at all: an interrupt mid-write must not leave half a config behind.
+    _atomic_write(out_cfg, header + tomli_w.dumps(body))
+    lines = ["iteration,best_cost", *(f"{i},{c!r}" for i, c in enumerate(history))]
+    _atomic_write(out_hist, "\n".join(lines) + "\n")
     return out_cfg, out_hist
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def tune(cfg: Config, config_path: Path, method: str | None = None, quiet: bool = False,
