@@ -111,7 +111,6 @@ class Link:
         """The plant's ROUTER: the identity of the controller it shook hands with."""
         self.joined = False
         """True once the handshake is done (from then on, heartbeats when idle)."""
-        self.peer_info: dict[str, Any] = {}
         self.ctx = zmq.Context()
         self.sock = self.ctx.socket(zmq.ROUTER if role == "plant" else zmq.DEALER)
         self.sock.setsockopt(zmq.LINGER, 500)
@@ -294,7 +293,6 @@ class Link:
                     self.send_control("reject", reason=problem)
                     raise HandshakeError(problem)
                 self.send_control("welcome", **mine)
-                self.peer_info = msg
                 self.joined = True
                 self.last_rx_ns = time.monotonic_ns()
                 return
@@ -305,7 +303,6 @@ class Link:
                 if problem:
                     self.send_control("bye", reason=f"handshake: {problem}")
                     raise HandshakeError(problem)
-                self.peer_info = msg
                 self.joined = True
                 self.last_rx_ns = time.monotonic_ns()
                 return

@@ -21,10 +21,9 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from hil_bridge.clock import PlacementError, apply_placement, wait_until
+from hil_bridge.clock import wait_until
 from hil_bridge.config import Config
 from hil_bridge.constants import NS_PER_S
-from hil_bridge.exits import Exit
 from hil_bridge.frames import (
     ENU_TO_NED,
     FLU_TO_FRD,
@@ -44,6 +43,7 @@ from hil_bridge.runtime import (
     Outcome,
     PlantCore,
     StopFlag,
+    start_node,
 )
 
 EARTH_RADIUS_M = 6_378_137.0
@@ -113,15 +113,8 @@ class MavStream:
 
 def _shell(role: str, cfg: Config, out_dir: Path, cpu: int, loop: Any, rec: Recorder,
            on_fault: Any) -> Outcome:
-    events = EventLog(out_dir / "events.jsonl", role)
-    out = Outcome(role)
-    stop = StopFlag()
-    stop.install()
-    node_cfg = cfg.plant if role == "plant" else cfg.controller
-    try:
-        out.extra["placement"] = apply_placement(role, cpu, node_cfg.rt_priority)
-    except PlacementError as exc:
-        out.code, out.reason = int(Exit.CONFIG), str(exc)
+    events, out, stop = start_node(role, cfg, out_dir, cpu)
+    if out.code:
         rec.close()
         out.write(out_dir)
         return out

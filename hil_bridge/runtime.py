@@ -227,10 +227,10 @@ class StopFlag:
         return self.set
 
 
-def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
-              loop: Callable[[Link, Outcome, StopFlag], None], rx: SignalTable, tx: SignalTable,
-              on_fault: Callable[[str], None], stats: Callable[[], dict[str, Any]]) -> Outcome:
-    """The shell both nodes share: placement, link, handshake, loop, orderly end."""
+def start_node(role: str, cfg: Config, out_dir: Path, cpu: int) -> tuple[EventLog, Outcome, StopFlag]:
+    """What every node does first, whatever its transport: event log, outcome, signal handlers,
+    placement. A placement the OS refuses is recorded (exit 2, a ``refused`` event): the caller
+    checks ``outcome.code`` before going on."""
     events = EventLog(out_dir / "events.jsonl", role)
     out = Outcome(role)
     stop = StopFlag()
@@ -241,6 +241,15 @@ def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
     except PlacementError as exc:
         out.code, out.reason = int(Exit.CONFIG), str(exc)
         events.emit("refused", reason=out.reason)
+    return events, out, stop
+
+
+def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
+              loop: Callable[[Link, Outcome, StopFlag], None], rx: SignalTable, tx: SignalTable,
+              on_fault: Callable[[str], None], stats: Callable[[], dict[str, Any]]) -> Outcome:
+    """The shell both nodes share: placement, link, handshake, loop, orderly end."""
+    events, out, stop = start_node(role, cfg, out_dir, cpu)
+    if out.code:
         out.write(out_dir)
         return out
     try:
