@@ -312,6 +312,8 @@ class CommandIn:
             out = []
             for n, (off, w) in enumerate(wires):
                 end = wires[n + 1][0] if n + 1 < len(wires) else self.substeps
+                # the level where a new duty takes over (a duty of 0 or 1 has no edges at all)
+                out.append((off, s.unit_max if pwm.level(w[i], (start + off) * self.h) else s.unit_min))
                 for t, state in pwm.edges(w[i], (start + off) * self.h, (start + end) * self.h):
                     j = min(max(math.ceil(t / self.h - 1e-9) - start, 0), self.substeps - 1)
                     out.append((j, s.unit_max if state else s.unit_min))

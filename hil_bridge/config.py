@@ -24,6 +24,7 @@ from hil_bridge import registry
 from hil_bridge.chains import BoardProfile, CommandSpec, MeasureSpec, load_profile
 from hil_bridge.converters import ConverterSpec, PwmSpec
 from hil_bridge.impair import ImpairmentSpec
+from hil_bridge.signals import SignalTable
 
 MODES = ("lockstep", "realtime")
 
@@ -88,6 +89,14 @@ class TuneSection:
     """Penalty: weight times the mean chattering index of the commands."""
     overshoot_weight: float = field(default=0.0, metadata={"min": 0.0})
     """Penalty: weight times the largest step overshoot (%) of the axes."""
+    thd_weight: float = field(default=0.0, metadata={"min": 0.0})
+    """Penalty: weight times the THD (%) of ``thd_signal`` over the run's last 10-cycle window."""
+    thd_signal: str = "i_s"
+    """The plant state whose THD is penalised."""
+    thd_fundamental_hz: float = field(default=50.0, metadata={"min_exclusive": 0.0})
+    duration_s: float = field(default=0.0, metadata={"min": 0.0})
+    """Length of each tuning run (0: the run's own ``run.duration_s``); the tuned config keeps
+    the run's duration."""
     method: str = field(default="pso", metadata={"choices": ("pso", "de")})
     particles: int = field(default=20, metadata={"min": 2})
     iterations: int = field(default=30, metadata={"min": 1})
@@ -378,6 +387,13 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         resolved[name] = {**flat, **_plain(section.parts)}
     warnings = _channel_warnings(measure, command, profile) if board.warn_channels else ()
     tune = _tune(raw, resolved, src)
+    law_cls = controller.cls
+    for plugin in (plant_cls, law_cls):  # a plugin's cross-key checks, e.g. one section against another
+        check = getattr(plugin, "check_config", None)
+        if check is not None:
+            check(resolved, src)
+    if tune.variables:
+        _check_tune_axes(tune, plant_cls, law_cls, src)
     if tune.variables:
         resolved["tune"] = {**_plain(tune), "variables": {k: list(v) for k, v in tune.variables.items()}}
     return Config(src, run, link, plant, controller, board, profile, measure, command, warnings, tune,
@@ -417,6 +433,19 @@ def _tune(raw: Mapping[str, Any], resolved: Mapping[str, Any], src: str) -> Tune
         checked[key] = (lo, hi)
     tuned: TuneSection = dataclasses.replace(tune, variables=types.MappingProxyType(checked))
     return tuned
+
+
+def _check_tune_axes(tune: TuneSection, plant_cls: type, law_cls: type, src: str) -> None:
+    states = plant_cls.state.names  # type: ignore[attr-defined]
+    refs = law_cls.references.names + getattr(law_cls, "extras", SignalTable(())).names  # type: ignore[attr-defined]
+    for axis in tune.axes:
+        if axis not in states or f"{axis}_ref" not in refs:
+            usable = [a for a in states if f"{a}_ref" in refs]
+            raise ConfigError(src, "tune.axes", f"expected axes among {', '.join(usable) or '(none)'} "
+                              f"(a plant state with a reference AXIS_ref), got {axis!r}")
+    if tune.thd_weight and tune.thd_signal not in states:
+        raise ConfigError(src, "tune.thd_signal", f"expected one of the plant's states "
+                          f"({', '.join(states)}), got {tune.thd_signal!r}")
 
 
 def _chains(raw: Mapping[str, Any], name: str, cls: type, signals: tuple[str, ...],

@@ -180,6 +180,18 @@ class Pwm:
         d = min(max(duty, 0.0), 1.0)
         return math.floor(d * self.period_counts + 0.5) / self.period_counts
 
+    def level(self, duty: float, t: float) -> int:
+        """The high side's state (1 on, 0 off) at time ``t`` for a duty held since the last edge."""
+        d = self.quantise(duty)
+        p = self.period_s
+        on_time = d * p
+        if on_time <= self.dead_time_s:
+            return 0
+        phase = t - math.floor(t / p) * p
+        if self.alignment == "center":
+            return int((p - on_time) / 2.0 + self.dead_time_s <= phase < (p + on_time) / 2.0)
+        return int(self.dead_time_s <= phase < on_time)
+
     def edges(self, duty: float, t0: float, t1: float) -> list[tuple[float, int]]:
         """Switching instants of the high side in [t0, t1): (time, state 1 on / 0 off).
 

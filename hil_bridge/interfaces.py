@@ -42,8 +42,8 @@ class PlantModel(Protocol):
 
     def measure(self, x: Sequence[float], tick: int) -> list[float]: ...
 
-    def extras_row(self, x: Sequence[float], u: Sequence[float]) -> list[float]:
-        """Derived values worth recording (e.g. rotor commands), in the order of ``extras``."""
+    def extras_row(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
+        """Derived values worth recording at ``tick`` (e.g. rotor commands), in the order of ``extras``."""
         ...
 
     def safe_input(self) -> list[float]:

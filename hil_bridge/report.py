@@ -158,3 +158,8 @@ def report(run: Path) -> Iterator[str]:
                  plot_delays(summary, run / "delays.png")):
         if made is not None:
             yield str(made)
+    from hil_bridge.summary import plant_class
+    hook = getattr(plant_class(run), "plots", None)
+    if hook is not None:  # a plant's own plots (the filter's spectrum against IEEE 519, ...)
+        for path in hook(plant, ctrl, summary, run):
+            yield str(path)

@@ -106,7 +106,7 @@ class PlantCore:
             lateness_ns: int = 0, rtt_ns: int = -1, missed: int = 0) -> list[float]:
         """A record row; ``rtt_ns`` -1 means no round trip was measured (offline, safe-state row)."""
         return [tick, tick / self.cfg.run.control_rate_hz, lateness_ns, rtt_ns, missed,
-                *x, *u, *self.model.extras_row(x, u)]
+                *x, *u, *self.model.extras_row(x, u, tick)]
 
 
 class ControllerCore:
@@ -123,10 +123,12 @@ class ControllerCore:
         # to PX4's motor outputs) have no chain of their own: ideal.
         self.command_out = CommandOut([cfg.command.get(n, CommandSpec()) for n in law.outputs.names],
                                       cfg.profile)
+        self.extras: SignalTable = getattr(law, "extras", SignalTable(()))
+        """Internal values a law records (optional: ``extras`` and ``extras_row(state)``)."""
         self.columns = (_CLOCK + SignalTable.of(("compute_ns", "ns"))
-                        + law.inputs + law.references + law.outputs)
+                        + law.inputs + law.references + law.outputs + self.extras)
         self.groups = {"groups": {"inputs": law.inputs.names, "references": law.references.names,
-                                  "outputs": law.outputs.names}}
+                                  "outputs": law.outputs.names, "extras": self.extras.names}}
         self.state = law.initial_state()
 
     def step(self, tick: int, wire: Sequence[float]) -> tuple[list[float], list[float]]:
@@ -141,7 +143,8 @@ class ControllerCore:
             raise Diverged(f"the control law failed at tick {tick} (t = {t:g} s): {exc}") from None
         if not finite:
             raise Diverged(f"the control law's command is not finite at tick {tick} (t = {t:g} s)")
-        return self.command_out(u), [tick, t, 0, *y, *ref, *u]
+        extras = self.law.extras_row(self.state) if self.extras else []
+        return self.command_out(u), [tick, t, 0, *y, *ref, *u, *extras]
 
     def chain_stats(self) -> dict[str, Any]:
         return {"up": self.measure_in.inbox.impairment.stats(), "up_missing": self.measure_in.missing,

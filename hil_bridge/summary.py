@@ -21,6 +21,32 @@ def _node(run_dir: Path, role: str) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def plant_class(run_dir: Path) -> type | None:
+    """The plant class of a run folder's ``config.toml`` (None if it names none we can load)."""
+    path = run_dir / "config.toml"
+    if not path.exists():
+        return None
+    import tomllib
+
+    from hil_bridge import registry
+    try:
+        return registry.resolve("plant", tomllib.loads(path.read_text())["plant"]["model"])
+    except (LookupError, KeyError, tomllib.TOMLDecodeError):
+        return None
+
+
+def _plant_analysis(run_dir: Path, plant: Record | None, ctrl: Record | None, ticks: int) -> dict[str, Any]:
+    """A plant's own summary sections (optional ``summarize(plant, controller, config)`` hook)."""
+    cls = plant_class(run_dir)
+    hook = getattr(cls, "summarize", None)
+    if hook is None or plant is None or ticks < 2:
+        return {}
+    import tomllib
+    resolved = tomllib.loads((run_dir / "config.toml").read_text())
+    result: dict[str, Any] = hook(plant, ctrl, resolved, min(ticks, len(plant)))
+    return result
+
+
 def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_hash: str = "",
               verdict: tuple[int, str] | None = None) -> dict[str, Any]:
     """Compute the summary of ``run_dir`` and write it as ``summary.json``.
@@ -50,6 +76,9 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
                                                         tr[:, truth.columns.index(axis)])
         for col in ctrl.groups.get("outputs", ()):
             out["commands"][col] = metrics.effort(t, c[:, ctrl.columns.index(col)])
+    analysis = _plant_analysis(run_dir, plant, ctrl, ticks)
+    if analysis:
+        out.update(analysis)
     if plant is not None and ticks > 0 and mode != "offline":
         p = plant.data[:min(ticks, len(plant))]
         rtt = p[:, plant.columns.index("rtt_ns")]
@@ -101,6 +130,21 @@ def format_summary(s: dict[str, Any]) -> str:
         for axis, m in steps.items():
             lines.append(f"  {axis:<8}{_fmt(m['rise_time_s']):>9}  {_fmt(m['settling_time_s']):>10}  "
                          f"{_fmt(m['overshoot_pct'], ' %'):>9}")
+    p = s.get("power")
+    if p and p.get("windows"):
+        ieee = p["ieee519"]
+        lines.append(f"source current THD {p['thd_pct']:.3g} % (IEC 61000-4-7, last of {p['windows']} "
+                     f"10-cycle windows), TDD {p['tdd_pct']:.3g} %; "
+                     f"IEEE 519 (Isc/IL {p['isc_over_il']:.3g}): "
+                     + ("pass" if ieee["pass"] else "FAIL" + (f" at orders {ieee['failing_orders']}"
+                                                             if ieee["failing_orders"] else " on TDD")))
+        others = ", ".join(f"{k} {v:.3g} %" for k, v in p.get("thd_other_pct", {}).items())
+        sw = p.get("switching_frequency_hz")
+        lines.append(f"  THD of {others}; switching frequency {_fmt(sw, ' Hz')}")
+        for seg in p.get("dc_link", {}).get("segments", []):
+            lines.append(f"  DC link from {seg['from_s']:g} s to {seg['reference_v']:g} V: overshoot "
+                         f"{seg['overshoot_pct']:.3g} %, settling {_fmt(seg['settling_time_s'], ' s')}, "
+                         f"ripple {seg['ripple_v']:.3g} V p-p, mean {seg['mean_v']:.4g} V")
     link = s.get("link", {})
     if "rtt" in link:
         r = link["rtt"]

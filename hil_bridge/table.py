@@ -32,8 +32,7 @@ def with_bench(cfg: config.Config, bench_file: Path) -> config.Config:
     """``cfg`` with the board, chains and link impairments of ``bench_file``."""
     bench = tomllib.loads(bench_file.read_text())
     tree = copy.deepcopy(dict(cfg.resolved))
-    for section in BENCH_SECTIONS:
-        tree.pop(section, None)
+    for section in BENCH_SECTIONS:  # the sections the bench file has replace the config's
         if section in bench:
             tree[section] = bench[section]
     for direction in ("up", "down"):

@@ -88,25 +88,39 @@ def pso(cost: Callable[[np.ndarray], np.ndarray], lo: Sequence[float], hi: Seque
 # The cost of one configuration: an offline run without records
 
 
+def _axis_sources(plant: PlantCore, ctrl: ControllerCore, axis: str) -> tuple[int, int]:
+    """(index in the plant state, index in the law's references + extras) of a tuned axis."""
+    return (plant.model.state.index(axis),
+            (ctrl.law.references + ctrl.extras).index(f"{axis}_ref"))
+
+
 def run_cost(cfg: Config, tune: TuneSection) -> float:
-    """The tuning cost of ``cfg``: sum over the axes of the error integral, plus penalties."""
+    """The tuning cost of ``cfg``: sum over the axes of the error integral, plus penalties.
+
+    An axis is a plant state whose reference ``AXIS_ref`` is one of the law's references or
+    recorded extras (the filter's current loop: ``i_c`` against ``i_c_ref``).
+    """
     plant, ctrl = PlantCore(cfg), ControllerCore(cfg)
-    refs = ctrl.law.references.names
-    axes = [(a, plant.model.state.index(a), refs.index(f"{a}_ref")) for a in tune.axes]
+    axes = [_axis_sources(plant, ctrl, a) for a in tune.axes]
     n = cfg.run.ticks
     truth = np.empty((n, len(axes)))
     ref = np.empty((n, len(axes)))
-    commands = np.empty((n, len(ctrl.law.outputs)))
+    n_in, n_ref, n_out = len(ctrl.law.inputs), len(ctrl.law.references), len(ctrl.law.outputs)
+    commands = np.empty((n, n_out))
+    thd_i = plant.model.state.index(tune.thd_signal) if tune.thd_weight else -1
+    thd_x = np.empty(n if tune.thd_weight else 0)
     x = plant.model.initial_state()
     try:
         for k in range(n):
             wire_u, row = ctrl.step(k, plant.outbound(x, k))
             plant.inbound(k, wire_u)
             timeline = plant.timeline(k)
-            r = row[3 + len(ctrl.law.inputs):]
-            for j, (_, si, ri) in enumerate(axes):
+            r = row[3 + n_in:3 + n_in + n_ref] + row[3 + n_in + n_ref + n_out:]
+            for j, (si, ri) in enumerate(axes):
                 truth[k, j], ref[k, j] = x[si], r[ri]
-            commands[k] = row[-len(ctrl.law.outputs):]
+            commands[k] = row[3 + n_in + n_ref:3 + n_in + n_ref + n_out]
+            if thd_i >= 0:
+                thd_x[k] = x[thd_i]
             x = plant.advance(x, timeline, k)
     except Diverged:
         return DIVERGED_COST
@@ -117,6 +131,10 @@ def run_cost(cfg: Config, tune: TuneSection) -> float:
         m = metrics.tracking(t, ref[:, j], truth[:, j])
         total += float(m[tune.cost] or 0.0)
         overshoot = max(overshoot, float(m["overshoot_pct"] or 0.0))
+    if tune.thd_weight:
+        from hil_bridge import power
+        windows = power.thd_series(thd_x, cfg.run.control_rate_hz, tune.thd_fundamental_hz)
+        total += tune.thd_weight * (float(windows[-1][1]) if windows else 100.0)
     if tune.chattering_weight:
         chat = np.mean([metrics.effort(t, commands[:, i])["chattering"] for i in range(commands.shape[1])])
         total += tune.chattering_weight * float(chat)
@@ -148,6 +166,8 @@ class SwarmEvaluator:
 
     def __init__(self, cfg: Config, workers: int) -> None:
         self.resolved = dict(copy.deepcopy(dict(cfg.resolved)))
+        if cfg.tune.duration_s > 0:  # tune on a shorter scenario than the run's
+            self.resolved["run"]["duration_s"] = cfg.tune.duration_s
         self.keys = list(cfg.tune.variables)
         self.src = cfg.source
         self.workers = workers

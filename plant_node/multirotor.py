@@ -219,7 +219,7 @@ class MultirotorPlant:
     def measure(self, x: Sequence[float], tick: int) -> list[float]:
         return list(x[:12])
 
-    def extras_row(self, x: Sequence[float], u: Sequence[float]) -> list[float]:
+    def extras_row(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
         return self.rotor_commands(u)
 
     def safe_input(self) -> list[float]:

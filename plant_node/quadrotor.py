@@ -185,7 +185,7 @@ class QuadrotorPlant:
     def measure(self, x: Sequence[float], tick: int) -> list[float]:
         return list(x[:12])
 
-    def extras_row(self, x: Sequence[float], u: Sequence[float]) -> list[float]:
+    def extras_row(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
         return mix(self.params, u)
 
     def safe_input(self) -> list[float]:

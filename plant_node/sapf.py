@@ -1,0 +1,463 @@
+"""The thesis's single-phase shunt active power filter (SP-SAPF), switched and averaged.
+
+Circuit (``shared/reference/plants-and-controllers.md`` section 2): the source ``vs`` behind
+``Ls`` feeds the point of common coupling (PCC); at the PCC a diode bridge feeds ``RL || CL``
+through ``LL`` (the nonlinear load, with an optional resistor switched in parallel), and a full
+H-bridge feeds the DC-link capacitor ``C`` through ``Lf`` (with its resistance ``Rf``). ``i_c``
+flows from the PCC into the inverter, so ``i_s = i_L + i_c``::
+
+    Lf di_c/dt = v_pcc - Rf i_c - u Vc       C dVc/dt = u i_c       Ls di_s/dt = vs - v_pcc
+    bridge conducting with polarity p:       LL di_LL/dt = p v_pcc - v_CL
+                                             CL dv_CL/dt = i_LL - v_CL / R_load
+
+``u`` is the bridge's output as a fraction of Vc: +1 (S1, S4 on), -1 (S2, S3 on), or a duty ratio
+d in [-1, 1], which *is* the averaged model. So one class serves both: fed with the switching
+instants of a PWM unit (``command.signals.u.pwm_mode = "switching"``) or a hysteresis law's gate
+state it is the switched model; fed with the tick's duty (``pwm_mode = "average"`` or an ideal
+chain) it is the averaged one.
+
+Between events the circuit is linear and, with the source written as harmonic oscillators, also
+autonomous: each sub-step is one exact matrix exponential, ``z(t + h) = exp(A h) z(t)``, with
+``A`` fixed per topology. Topologies: the diode bridge off, conducting with p = +1 or -1, or in
+commutation overlap (all four diodes on, v_pcc = 0, while the AC current passes from +i_LL to
+-i_LL through Ls); the inverter active (gates enabled), conducting through its freewheeling
+diodes (gates disabled, i_c not yet zero), or blocked. Events (a diode turning on or off) are
+found at the sub-step where they happen (so at 1 us resolution with 1 MHz sub-steps) and the
+state is projected onto the new topology's constraints (for example i_LL = 0 exactly when the
+bridge stops conducting: no negative DC current).
+
+The sub-step propagators are computed once per topology and command value (the switched model
+uses two), with their powers, so a constant-command stretch of n sub-steps is one matrix
+product; a duty between the grid's points is interpolated (linear in d; the error over one tick
+is below 1e-7 of the state).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+import scipy.linalg
+
+from hil_bridge.config import ConfigError
+from hil_bridge.interfaces import ConfigTypes
+from hil_bridge.signals import SignalTable
+
+POSITIVE = {"min_exclusive": 0.0}
+
+# Bridge topologies and inverter modes (stored as floats in the state vector).
+OFF, POS_, NEG, OVERLAP = 0, 1, 2, 3
+ACTIVE, DIODE_POS, DIODE_NEG, BLOCKED = 0, 1, 2, 3
+IS, IC, ILL, VCL, VC = range(5)
+"""Indices of the circuit states."""
+GRID = 200
+"""Duty grid: 201 points over [-1, 1]."""
+
+
+@dataclass(frozen=True)
+class SapfSource:
+    peak_v: float = field(default=50.0, metadata=POSITIVE)
+    """Fundamental peak (the thesis's Table 5.1 gives 50 V; its waveform spans +-50 V)."""
+    frequency_hz: float = field(default=50.0, metadata=POSITIVE)
+    harmonic_orders: tuple[int, ...] = ()
+    """Pollution: harmonic orders (for example [3, 5]) with their amplitudes below."""
+    harmonic_pct: tuple[float, ...] = ()
+    """Amplitude of each harmonic in % of the fundamental (the same length as harmonic_orders)."""
+    harmonic_phase_rad: tuple[float, ...] = ()
+    """Phase of each harmonic (empty: all zero)."""
+    phase_rad: float = 0.0
+    """vs = peak sin(w t + phase) + sum of the harmonics."""
+
+    def thd_pct(self) -> float:
+        return math.sqrt(sum(p * p for p in self.harmonic_pct))
+
+
+@dataclass(frozen=True)
+class SapfCircuit:
+    """Thesis Table 5.1; Rf is not in the table (a typical winding resistance of an 8 mH choke)."""
+
+    source_inductance_h: float = field(default=4e-3, metadata=POSITIVE)
+    load_inductance_h: float = field(default=2e-3, metadata=POSITIVE)
+    load_resistance_ohm: float = field(default=11.5, metadata=POSITIVE)
+    load_capacitance_f: float = field(default=550e-6, metadata=POSITIVE)
+    filter_inductance_h: float = field(default=8e-3, metadata=POSITIVE)
+    filter_resistance_ohm: float = field(default=0.1, metadata={"min": 0.0})
+    dc_link_capacitance_f: float = field(default=1100e-6, metadata=POSITIVE)
+
+
+@dataclass(frozen=True)
+class SapfLoadStep:
+    """A resistor switched in parallel with RL (the thesis: 23 ohm from 1 s to 1.5 s)."""
+
+    resistance_ohm: float = field(default=23.0, metadata=POSITIVE)
+    on_s: float = field(default=-1.0)
+    """When it is connected (negative: never)."""
+    off_s: float = field(default=-1.0)
+    """When it is disconnected (negative: never)."""
+
+
+@dataclass(frozen=True)
+class SapfInitial:
+    dc_link_v: float = field(default=50.0, metadata={"min": 0.0})
+    """Vc at t = 0. The default is the source peak: the DC link pre-charged through the bridge's
+    freewheeling diodes, as it is before the gates are enabled."""
+    load_capacitor_v: float = field(default=0.0, metadata={"min": 0.0})
+
+
+class Propagators:
+    """exp(A h)^j for j = 1..n, per topology key, computed on first use."""
+
+    def __init__(self, build: Any, n: int, h: float) -> None:
+        self.build, self.n, self.h = build, n, h
+        self._cache: dict[tuple[int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def powers(self, key: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """(P, GP): P[j] = exp(A h)^(j+1), GP[j] = G P[j] (the guards after j+1 sub-steps)."""
+        hit = self._cache.get(key)
+        if hit is None:
+            a, g = self.build(key)
+            step = scipy.linalg.expm(a * self.h)
+            p = np.empty((self.n, *a.shape))
+            p[0] = step
+            for j in range(1, self.n):
+                p[j] = p[j - 1] @ step
+            hit = (p, np.einsum("kn,jnm->jkm", g, p))
+            self._cache[key] = hit
+        return hit
+
+
+class SapfPlant:
+    """The SP-SAPF as the bridge sees it: u and the gate enable in; vs, v_pcc and currents out."""
+
+    state: ClassVar[SignalTable] = SignalTable.of(
+        ("i_s", "A"), ("i_c", "A"), ("i_LL", "A"), ("v_CL", "V"), ("Vc", "V"),
+        ("bridge", "1"), ("inverter", "1"), ("u_last", "1"), ("switchings", "1"))
+    outputs: ClassVar[SignalTable] = SignalTable.of(
+        ("v_s", "V"), ("v_pcc", "V"), ("i_s", "A"), ("i_L", "A"), ("i_c", "A"), ("Vc", "V"))
+    inputs: ClassVar[SignalTable] = SignalTable.of(("u", "1"), ("gate_enable", "1"))
+    extras: ClassVar[SignalTable] = SignalTable.of(("v_s", "V"), ("v_pcc", "V"), ("i_L", "A"))
+
+    @classmethod
+    def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
+        return {"source": SapfSource, "circuit": SapfCircuit, "load_step": SapfLoadStep,
+                "initial": SapfInitial}
+
+    @classmethod
+    def check_config(cls, resolved: Mapping[str, Any], src: str) -> None:
+        """Cross-key checks the field constraints cannot express."""
+        s = resolved["plant"]["source"]
+        n = len(s["harmonic_orders"])
+        if len(s["harmonic_pct"]) != n:
+            raise ConfigError(src, "plant.source.harmonic_pct",
+                              f"expected {n} values (one per harmonic order), got {len(s['harmonic_pct'])}")
+        if s["harmonic_phase_rad"] and len(s["harmonic_phase_rad"]) != n:
+            raise ConfigError(src, "plant.source.harmonic_phase_rad", f"expected {n} values or none")
+        if any(h < 2 for h in s["harmonic_orders"]):
+            raise ConfigError(src, "plant.source.harmonic_orders", "expected orders of 2 or more")
+        rate = resolved["plant"]["rate_hz"]
+        for name, c in resolved["command"]["signals"].items():
+            if c["output"] == "pwm" and c["pwm_mode"] == "switching" and c["carrier_hz"] * 2 > rate:
+                raise ConfigError(src, f"command.signals.{name}.carrier_hz",
+                                  f"expected at most half the plant's rate (plant.rate_hz = {rate} Hz "
+                                  f"resolves switching instants to {1e6 / rate:g} us), "
+                                  f"got {c['carrier_hz']:g}")
+
+    def __init__(self, parts: Mapping[str, Any], dt_s: float, substeps: int,
+                 rng: np.random.Generator) -> None:
+        self.source: SapfSource = parts["source"]
+        self.circuit: SapfCircuit = parts["circuit"]
+        self.load_step: SapfLoadStep = parts["load_step"]
+        self.initial: SapfInitial = parts["initial"]
+        self.dt_s, self.substeps, self.h = dt_s, substeps, dt_s / substeps
+        s = self.source
+        self.w0 = 2.0 * math.pi * s.frequency_hz
+        phases = s.harmonic_phase_rad or (0.0,) * len(s.harmonic_orders)
+        # (order, amplitude, phase) of every source component, the fundamental first
+        self.components = [(1, s.peak_v, s.phase_rad)] + [
+            (h, s.peak_v * pct / 100.0, ph) for h, pct, ph in zip(s.harmonic_orders, s.harmonic_pct, phases)]
+        self.size = 5 + 2 * len(self.components)
+        self.props = Propagators(self._matrices, substeps, self.h)
+        self._memo: tuple[float, list[float], tuple[float, float, float]] | None = None
+
+    # -- the circuit as linear algebra --------------------------------------------------------
+
+    def _pcc_row(self, bridge: int, mode: int, w: float, load: int) -> np.ndarray:
+        """v_pcc as a row vector over z, for a topology; ``w`` the bridge output fraction."""
+        c = self.circuit
+        r = np.zeros(self.size)
+        if bridge == OVERLAP:
+            return r
+        c_lf = 0.0 if mode == BLOCKED else 1.0 / c.filter_inductance_h
+        g = 1.0 / c.source_inductance_h + c_lf
+        for k, (_, amp, _) in enumerate(self.components):
+            r[5 + 2 * k] = amp / c.source_inductance_h
+        r[IC] = c_lf * c.filter_resistance_ohm
+        r[VC] = c_lf * w
+        if bridge in (POS_, NEG):
+            g += 1.0 / c.load_inductance_h
+            r[VCL] = (1.0 if bridge == POS_ else -1.0) / c.load_inductance_h
+        return r / g
+
+    def _w(self, mode: int, u_index: int) -> float:
+        return {DIODE_POS: 1.0, DIODE_NEG: -1.0, BLOCKED: 0.0}.get(mode, u_index / (GRID / 2) - 1.0)
+
+    def _matrices(self, key: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """(A, G) of a topology: z' = A z, and the guards G z > 0 that end it."""
+        bridge, mode, u_index, load = key
+        c = self.circuit
+        w = self._w(mode, u_index)
+        n = self.size
+        a = np.zeros((n, n))
+        v = self._pcc_row(bridge, mode, w, load)
+        vs = np.zeros(n)
+        for k, (order, amp, _) in enumerate(self.components):
+            i = 5 + 2 * k
+            vs[i] = amp
+            a[i, i + 1] = order * self.w0  # (sin, cos)' = w h (cos, -sin)
+            a[i + 1, i] = -order * self.w0
+        ls, lf, ll = c.source_inductance_h, c.filter_inductance_h, c.load_inductance_h
+        r_load = c.load_resistance_ohm
+        if load:
+            r_load = 1.0 / (1.0 / r_load + 1.0 / self.load_step.resistance_ohm)
+        a[IS] = (vs - v) / ls
+        if mode != BLOCKED:
+            a[IC] = v / lf
+            a[IC, IC] -= c.filter_resistance_ohm / lf
+            a[IC, VC] -= w / lf
+            a[VC, IC] = w / c.dc_link_capacitance_f
+        if bridge in (POS_, NEG):
+            a[ILL] = (1.0 if bridge == POS_ else -1.0) * v / ll
+            a[ILL, VCL] -= 1.0 / ll
+        elif bridge == OVERLAP:
+            a[ILL, VCL] = -1.0 / ll
+        a[VCL, ILL] = 1.0 / c.load_capacitance_f
+        a[VCL, VCL] = -1.0 / (r_load * c.load_capacitance_f)
+        guards = []
+        e = np.eye(n)
+        if bridge == OFF:
+            guards += [v - e[VCL], -v - e[VCL]]             # -> POS, -> NEG
+        elif bridge == POS_:
+            guards += [-e[ILL], -v]                          # -> OFF, -> OVERLAP
+        elif bridge == NEG:
+            guards += [-e[ILL], v]                           # -> OFF, -> OVERLAP
+        else:
+            i_l = e[IS] - e[IC]
+            guards += [i_l - e[ILL], -i_l - e[ILL], -e[ILL]]  # -> POS, -> NEG, -> OFF
+        if mode == DIODE_POS:
+            guards.append(-e[IC])                            # i_c reached zero: -> BLOCKED
+        elif mode == DIODE_NEG:
+            guards.append(e[IC])
+        elif mode == BLOCKED:
+            guards += [v - e[VC], -v - e[VC]]                # |v_pcc| > Vc: the diodes conduct
+        return a, np.array(guards)
+
+    # -- the bridge's interface -----------------------------------------------------------------
+
+    def initial_state(self) -> list[float]:
+        i = self.initial
+        return [0.0, 0.0, 0.0, i.load_capacitor_v, i.dc_link_v, OFF, BLOCKED, 0.0, 0.0]
+
+    def _source_state(self, t: float) -> list[float]:
+        out = []
+        for order, _, ph in self.components:
+            arg = order * self.w0 * t + ph
+            out += [math.sin(arg), math.cos(arg)]
+        return out
+
+    def _load(self, t: float) -> int:
+        s = self.load_step
+        return int(s.on_s >= 0.0 and t >= s.on_s - 1e-12 and not (0.0 <= s.off_s <= t + 1e-12))
+
+    def advance(self, x: Sequence[float], u: Sequence[float], tick: int, first: int = 0,
+                count: int | None = None) -> list[float]:
+        n_left = self.substeps - first if count is None else count
+        t0 = (tick * self.substeps + first) * self.h
+        load = self._load(tick * self.dt_s)
+        bridge, mode = int(x[5]), int(x[6])
+        enabled = u[1] >= 0.5
+        duty = min(max(u[0], -1.0), 1.0)
+        switchings = x[8] + (1.0 if enabled and duty != x[7] and abs(duty - x[7]) >= 1.5 else 0.0)
+        if enabled:
+            mode = ACTIVE
+        elif mode == ACTIVE:  # gates just disabled: the freewheeling diodes carry i_c to zero
+            mode = DIODE_POS if x[IC] > 0 else DIODE_NEG if x[IC] < 0 else BLOCKED
+        z = np.array([*x[:5], *self._source_state(t0)])
+        pos = duty * (GRID / 2) + GRID / 2
+        lo = min(int(pos), GRID - 1)
+        frac = pos - lo
+        done = 0
+        while done < n_left:
+            n = n_left - done
+            p, gp = self._stack(bridge, mode, lo, frac, load, n)
+            values = gp @ z
+            if values.max() <= 0.0:  # no event in the stretch: one product to its end
+                z = p[n - 1] @ z
+                break
+            j = int(np.argmax(values.max(axis=1) > 0.0))
+            guards = gp[j] @ z
+            z = p[j] @ z
+            done += j + 1
+            bridge, mode = self._switch(bridge, mode, int(np.argmax(guards > 0.0)), z)
+        return [*z[:5].tolist(), float(bridge), float(mode), duty if enabled else 0.0, switchings]
+
+    def _stack(self, bridge: int, mode: int, lo: int, frac: float, load: int,
+               n: int) -> tuple[np.ndarray, np.ndarray]:
+        if mode != ACTIVE or frac == 0.0:
+            p, gp = self.props.powers((bridge, mode, lo if mode == ACTIVE else 0, load))
+            return p[:n], gp[:n]
+        p0, g0 = self.props.powers((bridge, mode, lo, load))
+        p1, g1 = self.props.powers((bridge, mode, lo + 1, load))
+        return p0[:n] + frac * (p1[:n] - p0[:n]), g0[:n] + frac * (g1[:n] - g0[:n])
+
+    def _switch(self, bridge: int, mode: int, guard: int, z: np.ndarray) -> tuple[int, int]:
+        """The topology after guard ``guard`` fired, with ``z`` projected onto its constraints."""
+        bridge_guards = {OFF: 2, POS_: 2, NEG: 2, OVERLAP: 3}[bridge]
+        if guard < bridge_guards:
+            bridge = {OFF: (POS_, NEG), POS_: (OFF, OVERLAP), NEG: (OFF, OVERLAP),
+                      OVERLAP: (POS_, NEG, OFF)}[bridge][guard]
+        elif mode in (DIODE_POS, DIODE_NEG):
+            mode = BLOCKED
+            z[IC] = 0.0
+        else:  # blocked, and |v_pcc| exceeds Vc
+            mode = DIODE_POS if guard == bridge_guards else DIODE_NEG
+        if bridge == OFF:
+            z[ILL] = 0.0
+            z[IS] = z[IC]
+        elif bridge in (POS_, NEG) and guard < bridge_guards:
+            z[ILL] = max(z[ILL], 0.0)
+            z[IS] = z[IC] + (z[ILL] if bridge == POS_ else -z[ILL])
+        return bridge, mode
+
+    def v_source(self, t: float) -> float:
+        return float(sum(amp * math.sin(order * self.w0 * t + ph) for order, amp, ph in self.components))
+
+    def _observe(self, x: Sequence[float], t: float) -> tuple[float, float, float]:
+        """(vs, v_pcc, i_L) of state ``x`` at time ``t`` (remembered: measure and the record both ask)."""
+        memo = self._memo
+        if memo is not None and memo[0] == t and memo[1] == x:
+            return memo[2]
+        out = self._observe_now(x, t)
+        self._memo = (t, list(x), out)
+        return out
+
+    def _observe_now(self, x: Sequence[float], t: float) -> tuple[float, float, float]:
+        bridge, mode = int(x[5]), int(x[6])
+        w = x[7] if mode == ACTIVE else self._w(mode, 0)
+        z = np.array([*x[:5], *self._source_state(t)])
+        v_pcc = float(self._pcc_row(bridge, mode, w, 0) @ z)
+        i_l = {OFF: 0.0, POS_: x[ILL], NEG: -x[ILL]}.get(bridge, x[IS] - x[IC])
+        return self.v_source(t), v_pcc, i_l
+
+    def measure(self, x: Sequence[float], tick: int) -> list[float]:
+        vs, v_pcc, i_l = self._observe(x, tick * self.dt_s)
+        return [vs, v_pcc, x[IS], i_l, x[IC], x[VC]]
+
+    def extras_row(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
+        return list(self._observe(x, tick * self.dt_s))
+
+    def safe_input(self) -> list[float]:
+        """Gates off: the inverter's freewheeling diodes carry i_c to zero, then it is blocked."""
+        return [0.0, 0.0]
+
+    # -- analysis of a run (called by the bridge's summary and report) -------------------------
+
+    @classmethod
+    def short_circuit_ratio(cls, resolved: Mapping[str, Any], max_demand_a: float) -> float:
+        """Isc / IL at the PCC: Isc = Vpeak / (w Ls), both as peaks."""
+        p = resolved["plant"]
+        w = 2.0 * math.pi * p["source"]["frequency_hz"]
+        isc = p["source"]["peak_v"] / (w * p["circuit"]["source_inductance_h"])
+        return isc / max_demand_a if max_demand_a > 0 else math.inf
+
+    @classmethod
+    def summarize(cls, plant: Any, ctrl: Any, resolved: Mapping[str, Any], n: int) -> dict[str, Any]:
+        """The ``power`` section of ``summary.json``: THD, IEEE 519, switching frequency, DC link."""
+        from hil_bridge import power
+        fs = float(resolved["run"]["control_rate_hz"])
+        f0 = float(resolved["plant"]["source"]["frequency_hz"])
+        t, i_s = plant["t_s"][:n], plant["i_s"][:n]
+        series = power.thd_series(i_s, fs, f0)
+        demand = max((s[2] for s in series), default=0.0)
+        out = power.analyse(t, i_s, f0, fs, cls.short_circuit_ratio(resolved, demand),
+                            [("i_L", plant["i_L"][:n]), ("v_s", plant["v_s"][:n]),
+                             ("v_pcc", plant["v_pcc"][:n])])
+        if out.get("windows"):
+            start = round(out["window_start_s"] * fs)
+            out["switching_frequency_hz"] = power.switching_frequency_hz(plant["switchings"][start:n],
+                                                                         t[start:])
+        if ctrl is not None and "Vc_ref" in ctrl:
+            m = min(n, len(ctrl))
+            out["dc_link"] = power.dc_link(t[:m], plant["Vc"][:m], ctrl["Vc_ref"][:m], f0)
+        return {"power": out}
+
+    @classmethod
+    def plots(cls, plant: Any, ctrl: Any, summary: Mapping[str, Any], run_dir: Any) -> list[Any]:
+        """Waveforms, the source-current spectrum against IEEE 519, THD and Vc over time."""
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        p = summary.get("power", {})
+        if not p.get("windows"):
+            return []
+        made = []
+        t = plant["t_s"]
+        w0 = p["window_start_s"]
+        sel = (t >= w0) & (t < w0 + 0.06)
+        fig, axes = plt.subplots(4, 1, figsize=(9, 8), sharex=True)
+        axes[0].plot(t[sel], plant["v_s"][sel], label="v_s")
+        axes[0].plot(t[sel], plant["v_pcc"][sel], lw=0.5, alpha=0.6, label="v_pcc")
+        axes[1].plot(t[sel], plant["i_s"][sel], label="i_s")
+        axes[1].plot(t[sel], plant["i_L"][sel], label="i_L")
+        axes[2].plot(t[sel], plant["i_c"][sel], label="i_c (filter)")
+        if ctrl is not None and "i_c_ref" in ctrl:
+            n = min(len(ctrl), len(t))
+            cs = sel[:n]
+            axes[2].plot(ctrl["t_s"][:n][cs], ctrl["i_c_ref"][:n][cs], lw=0.8, label="i_c*")
+        axes[3].plot(t[sel], plant["Vc"][sel], label="Vc")
+        for ax, unit in zip(axes, ("V", "A", "A", "V")):
+            ax.set_ylabel(unit)
+            ax.legend(fontsize=7, loc="upper right")
+            ax.grid(alpha=0.3)
+        axes[-1].set_xlabel("t [s] (three cycles of the last THD window)")
+        fig.tight_layout()
+        made.append(_save(fig, run_dir / "waveforms.png"))
+        fig, ax = plt.subplots(figsize=(9, 3.5))
+        orders = list(range(2, 51))
+        ax.bar(orders, p["harmonics_pct_of_il"], color="tab:blue", label="i_s harmonic (% of I_L)")
+        ax.step(orders, p["ieee519"]["limits_pct"], where="mid", color="tab:red", label="IEEE 519 limit")
+        ax.set_yscale("log")
+        ax.set_ylim(1e-3, 100)
+        ax.set_xlabel("harmonic order")
+        ax.set_title(f"source current, last 10-cycle window: THD {p['thd_pct']:.2f} %, "
+                     f"TDD {p['tdd_pct']:.2f} %")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        made.append(_save(fig, run_dir / "spectrum.png"))
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+        ts = [s[0] for s in p["thd_series"]]
+        a1.plot(ts, [s[1] for s in p["thd_series"]], "o-")
+        a1.axhline(5.0, color="tab:red", lw=0.8, label="5 %")
+        a1.set_ylabel("THD i_s [%]")
+        a1.set_yscale("log")
+        a1.legend(fontsize=7)
+        a2.plot(t, plant["Vc"], lw=0.6, label="Vc")
+        if ctrl is not None and "Vc_ref" in ctrl:
+            a2.plot(ctrl["t_s"], ctrl["Vc_ref"], lw=0.8, label="Vc*")
+        a2.set_ylabel("V")
+        a2.set_xlabel("t [s]")
+        a2.legend(fontsize=7)
+        for ax in (a1, a2):
+            ax.grid(alpha=0.3)
+        fig.tight_layout()
+        made.append(_save(fig, run_dir / "thd.png"))
+        return made
+
+
+def _save(fig: Any, path: Any) -> Any:
+    import matplotlib.pyplot as plt
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
