@@ -124,6 +124,8 @@ class SapfState:
     pll_integral: float = 0.0
     f1: float = 0.0
     f2: float = 0.0
+    vs_prev: float = 0.0
+    vpcc_prev: float = 0.0
     vc_window: list[float] = field(default_factory=list)
     vc_sum: float = 0.0
     vc_next: int = 0
@@ -134,14 +136,21 @@ class SapfState:
     extras: list[float] = field(default_factory=list)
 
 
-def sogi(v1: float, v2: float, v: float, w: float, k: float, h: float) -> tuple[float, float]:
-    """One step of the second-order generalised integrator (v1 in phase with v, v2 lagging 90 deg).
+def sogi(v1: float, v2: float, v_prev: float, v: float, w: float, k: float,
+         h: float) -> tuple[float, float]:
+    """One step of the second-order generalised integrator: v1 in phase with v, v2 lagging 90 deg.
 
-    Semi-implicit Euler (v2 takes the new v1), which keeps the oscillator from growing.
+    ``v1' = w (k (v - v1) - v2)``, ``v2' = w v1``, discretised by the trapezoidal rule (Tustin),
+    which keeps the phase at the resonance; forward Euler lags by about 1.2 w h (0.019 rad at
+    50 Hz and 20 kHz, measured), and the PLL then locks to the lagging phase.
     """
-    v1 += h * w * (k * (v - v1) - v2)
-    v2 += h * w * v1
-    return v1, v2
+    a = 0.5 * w * h
+    ka = k * a
+    det = 1.0 + ka + a * a
+    drive = ka * (v_prev + v)
+    n1 = (1.0 - ka - a * a) * v1 - 2.0 * a * v2 + drive
+    n2 = 2.0 * a * v1 + (1.0 + ka - a * a) * v2 + a * drive
+    return n1 / det, n2 / det
 
 
 class SapfController:
@@ -206,14 +215,16 @@ class SapfController:
         h, _nom, pll = self.h, self.nominal, self.pll
         # PLL on the source voltage
         w = st.pll_integral + self.w0
-        st.v1, st.v2 = sogi(st.v1, st.v2, v_s, w, pll.sogi_gain, h)
+        st.v1, st.v2 = sogi(st.v1, st.v2, st.vs_prev, v_s, w, pll.sogi_gain, h)
+        st.vs_prev = v_s
         amp = math.hypot(st.v1, st.v2)
         eps = (st.v1 * math.cos(st.theta) + st.v2 * math.sin(st.theta)) / amp if amp > 1e-9 else 0.0
         st.pll_integral += pll.wn_rad_s ** 2 * eps * h
         w_hat = min(max(self.w0 + st.pll_integral + 2.0 * pll.zeta * pll.wn_rad_s * eps, 0.5 * self.w0),
                     1.5 * self.w0)
         st.theta = (st.theta + w_hat * h) % TWO_PI
-        st.f1, st.f2 = sogi(st.f1, st.f2, v_pcc, w, pll.sogi_gain, h)  # the PCC's fundamental
+        st.f1, st.f2 = sogi(st.f1, st.f2, st.vpcc_prev, v_pcc, w, pll.sogi_gain, h)  # the PCC's fundamental
+        st.vpcc_prev = v_pcc
         # DC-link PI on Vc averaged over a half-cycle
         if self.dc.half_cycle_filter:
             if len(st.vc_window) < self.window:

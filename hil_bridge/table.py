@@ -72,13 +72,17 @@ def table(paths: list[Path], overrides: list[str], bench: Path | None, hil: bool
             s = _run(cfg, run, hil)
             runs.append((label, run))
             commands = s["commands"].values()
+            if "power" in s:  # the filter: one row of power-quality figures per run
+                rows.append({"config": path.stem, "setting": setting, **power_row(s["power"]),
+                             "exit": s["exit"]["code"]})
+                continue
             for axis, m in s["metrics"].items():
                 rows.append({"config": path.stem, "setting": setting, "axis": axis,
                              **{k: m.get(k) for k in METRICS},
                              "effort": sum(c["effort"] for c in commands),
                              "chattering": sum(c["chattering"] for c in commands),
                              "exit": s["exit"]["code"]})
-    columns = ["config", "setting", "axis", *METRICS, "effort", "chattering", "exit"]
+    columns = list(dict.fromkeys(k for r in rows for k in r))
     with open(out_dir / "table.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=columns)
         w.writeheader()
@@ -88,14 +92,29 @@ def table(paths: list[Path], overrides: list[str], bench: Path | None, hil: bool
         return "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
 
     md = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    md += ["| " + " | ".join(fmt(r[c]) for c in columns) + " |" for r in rows]
+    md += ["| " + " | ".join(fmt(r.get(c)) for c in columns) + " |" for r in rows]
     (out_dir / "table.md").write_text("\n".join(md) + "\n")
     _overlay(runs, out_dir / "errors-overlay.png")
-    widths = [max(len(c), *(len(fmt(r[c])) for r in rows)) for c in columns]
+    widths = [max(len(c), *(len(fmt(r.get(c))) for r in rows)) for c in columns]
     lines = ["  ".join(c.rjust(w) for c, w in zip(columns, widths))]
-    lines += ["  ".join(fmt(r[c]).rjust(w) for c, w in zip(columns, widths)) for r in rows]
+    lines += ["  ".join(fmt(r.get(c)).rjust(w) for c, w in zip(columns, widths)) for r in rows]
     lines += [f"written: {out_dir / 'table.csv'}, {out_dir / 'table.md'}, {out_dir / 'errors-overlay.png'}"]
     return lines
+
+
+def power_row(p: dict[str, Any]) -> dict[str, Any]:
+    """The comparison columns of a ``power`` summary section (steady state: the last window)."""
+    last = p.get("dc_link", {}).get("segments", [{}])
+    first = last[0] if last else {}
+    return {"thd_pct": p.get("thd_pct"), "tdd_pct": p.get("tdd_pct"),
+            "ieee519": ("pass" if p["ieee519"]["pass"] else "fail") if "ieee519" in p else None,
+            "failing_orders": " ".join(str(h) for h in p.get("ieee519", {}).get("failing_orders", [])) or "-",
+            "i_L_thd_pct": p.get("thd_other_pct", {}).get("i_L"),
+            "f_sw_hz": p.get("switching_frequency_hz"),
+            "vc_mean_v": last[-1].get("mean_v") if last else None,
+            "vc_ripple_v": last[-1].get("ripple_v") if last else None,
+            "startup_overshoot_pct": first.get("overshoot_pct"),
+            "startup_settling_s": first.get("settling_time_s")}
 
 
 def _overlay(runs: list[tuple[str, Path]], path: Path) -> None:

@@ -181,3 +181,12 @@ def test_every_key_is_documented_in_the_readme(kind: str) -> None:
         leaf, tail = key.rsplit(".", 1)[-1], ".".join(key.split(".")[-2:])
         names = (leaf, tail, key, f"*.{leaf}")
         assert any(f"`{name}`" in readme for name in names), f"{key} is not documented"
+
+
+@pytest.mark.parametrize("name", ["sapf-sc.toml", "sapf-hc.toml", "sapf-smc.toml", "sapf-none.toml"])
+def test_every_filter_key_is_documented_in_the_readme(name: str) -> None:
+    readme = (QUAD.parent.parent / "README.md").read_text()
+    cfg = config.load(QUAD.parent / name)
+    for key in _leaves(dict(cfg.resolved)):
+        leaf, tail = key.rsplit(".", 1)[-1], ".".join(key.split(".")[-2:])
+        assert any(f"`{n}`" in readme for n in (leaf, tail, key, f"*.{leaf}")), f"{key} is not documented"
