@@ -137,6 +137,25 @@ def plant_cost_us(n: int) -> float:
     return timeit.timeit(lambda: core.model.advance(x, u, 3), number=n) / n / cfg.substeps * 1e6
 
 
+def filter_runs(sim_s: float) -> tuple[float, float, float]:
+    """(offline wall s, lockstep wall s, a bare ping-pong's round trips /s) for ``sim_s`` of
+    the filter under SC: 20 kHz control, 1 us sub-steps, switching instants through the PWM unit."""
+    import json
+
+    from hil_bridge.launcher import write_config
+    from hil_bridge.runtime import simulate
+    cfg = config.load(CONFIG.with_name("sapf-sc.toml"), [f"run.duration_s={sim_s}"])
+    with tempfile.TemporaryDirectory() as tmp:
+        write_config(cfg, Path(tmp))
+        offline = simulate(cfg, Path(tmp)).wall_s
+    with tempfile.TemporaryDirectory() as tmp:
+        if launch(cfg, Path(tmp), verbose=False) != 0:
+            raise RuntimeError("the filter's lockstep benchmark run failed")
+        lockstep = float(json.loads((Path(tmp) / "summary.json").read_text())["wall_s"])
+    cpu = sorted(os.sched_getaffinity(0))[-1]
+    return offline, lockstep, pingpong(cpu, cpu, 5000)
+
+
 def main(quick: bool = False) -> int:
     cpus = sorted(os.sched_getaffinity(0))
     same, other = cpus[-1], cpus[0]
@@ -184,6 +203,15 @@ def main(quick: bool = False) -> int:
     cost = plant_cost_us(2000 if quick else 20000)
     print("\n5. plant cost (quadrotor, RK4) per sub-step, against the same-CPU ping-pong round trip")
     print(f"   {cost:.2f} us per sub-step = {cost * pp / 1e6:.3f} round trips ({1e6 / pp:.1f} us each)")
+
+    f_s = 0.2 if quick else 2.0
+    offline, lockstep, pp = filter_runs(f_s)
+    print(f"\n6. the shunt active filter (SC), {f_s:g} s at 20 kHz control and 1 us sub-steps, against "
+          "real time")
+    print(f"   offline {offline:.2f} s ({f_s / offline:.2f}x real time); "
+          f"two-process lockstep {lockstep:.2f} s "
+          f"({f_s / lockstep:.2f}x real time; {f_s * 20000 / lockstep:.0f} ticks/s against a bare "
+          f"ping-pong's {pp:.0f} round trips/s)")
     return 0
 
 
