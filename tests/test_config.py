@@ -177,16 +177,16 @@ def test_every_key_is_documented_in_the_readme(kind: str) -> None:
     readme = (QUAD.parent.parent / "README.md").read_text()
     cfg = config.load(QUAD, [f'controller.trajectory={{kind = "{kind}"}}'])  # the whole table replaced
     assert cfg.resolved["controller"]["trajectory"]["kind"] == kind
-    for key in _leaves(dict(cfg.resolved)):
-        leaf, tail = key.rsplit(".", 1)[-1], ".".join(key.split(".")[-2:])
-        names = (leaf, tail, key, f"*.{leaf}")
-        assert any(f"`{name}`" in readme for name in names), f"{key} is not documented"
+    _assert_documented(cfg, readme)
 
 
 @pytest.mark.parametrize("name", ["sapf-sc.toml", "sapf-hc.toml", "sapf-smc.toml", "sapf-none.toml"])
 def test_every_filter_key_is_documented_in_the_readme(name: str) -> None:
-    readme = (QUAD.parent.parent / "README.md").read_text()
-    cfg = config.load(QUAD.parent / name)
+    _assert_documented(config.load(QUAD.parent / name), (QUAD.parent.parent / "README.md").read_text())
+
+
+def _assert_documented(cfg: config.Config, readme: str) -> None:
     for key in _leaves(dict(cfg.resolved)):
         leaf, tail = key.rsplit(".", 1)[-1], ".".join(key.split(".")[-2:])
-        assert any(f"`{n}`" in readme for n in (leaf, tail, key, f"*.{leaf}")), f"{key} is not documented"
+        names = (leaf, tail, key, f"*.{leaf}")
+        assert any(f"`{name}`" in readme for name in names), f"{key} is not documented"
