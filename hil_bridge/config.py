@@ -378,7 +378,7 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
     plant_cls = plant.cls
     measure, measure_raw = _chains(raw, "measure", MeasureSpec, plant_cls.outputs.names, src)
     command, command_raw = _chains(raw, "command", CommandSpec, plant_cls.inputs.names, src)
-    _check_converters(measure, command, profile, src)
+    _check_converters(measure, command, profile, src, plant.rate_hz)
 
     resolved = {"run": _plain(run), "link": _plain(link), "board": _plain(board),
                 "measure": measure_raw, "command": command_raw}
@@ -471,7 +471,7 @@ def _chains(raw: Mapping[str, Any], name: str, cls: type, signals: tuple[str, ..
 
 
 def _check_converters(measure: Mapping[str, MeasureSpec], command: Mapping[str, CommandSpec],
-                      profile: BoardProfile, src: str) -> None:
+                      profile: BoardProfile, src: str, plant_rate_hz: int) -> None:
     def converter(key: str, kind: str, name: str) -> None:
         try:
             profile.converter(kind, name)
@@ -497,6 +497,10 @@ def _check_converters(measure: Mapping[str, MeasureSpec], command: Mapping[str, 
             if c.carrier_hz > clock / 2:
                 raise ConfigError(src, f"{key}.carrier_hz", f"expected at most half the PWM clock "
                                   f"({clock / 2:g} Hz), got {c.carrier_hz:g}")
+            if c.pwm_mode == "switching" and c.carrier_hz * 2 > plant_rate_hz:
+                raise ConfigError(src, f"{key}.carrier_hz", f"expected at most half the plant's rate "
+                                  f"(plant.rate_hz = {plant_rate_hz} Hz resolves switching instants to "
+                                  f"{1e6 / plant_rate_hz:g} us), got {c.carrier_hz:g}")
 
 
 def _channel_warnings(measure: Mapping[str, MeasureSpec], command: Mapping[str, CommandSpec],

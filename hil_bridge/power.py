@@ -130,10 +130,11 @@ def dc_link(t: np.ndarray, vc: np.ndarray, ref: np.ndarray, f0: float, band: flo
     return {"segments": out}
 
 
-def analyse(t: np.ndarray, i_s: np.ndarray, f0: float, fs: float, isc_over_il: float,
+def analyse(t: np.ndarray, i_s: np.ndarray, f0: float, fs: float, short_circuit_a: float,
             extra: Sequence[tuple[str, np.ndarray]] = (), cycles: int = 10) -> dict[str, Any]:
     """The source current's THD over time and in steady state (the last window), its spectrum
-    against IEEE 519, and the THD of other named signals in the same window."""
+    against IEEE 519 (Isc/IL from ``short_circuit_a`` and the largest fundamental of any window,
+    both as peaks), and the THD of other named signals in the same window."""
     series = thd_series(i_s, fs, f0, cycles)
     n, synchronous = window_samples(fs, f0, cycles)
     if not series:
@@ -141,6 +142,7 @@ def analyse(t: np.ndarray, i_s: np.ndarray, f0: float, fs: float, isc_over_il: f
     last = slice((len(series) - 1) * n, len(series) * n)
     amps = harmonics(i_s[last], fs, f0, cycles)
     max_demand = max(s[2] for s in series)
+    isc_over_il = short_circuit_a / max_demand if max_demand > 0 else math.inf
     limits, tdd_limit = ieee519_limits(isc_over_il)
     pct = {h: 100.0 * float(amps[h]) / max_demand for h in limits}
     failing = [h for h in limits if pct[h] > limits[h]]

@@ -104,15 +104,15 @@ def table(paths: list[Path], overrides: list[str], bench: Path | None, hil: bool
 
 def power_row(p: dict[str, Any]) -> dict[str, Any]:
     """The comparison columns of a ``power`` summary section (steady state: the last window)."""
-    last = p.get("dc_link", {}).get("segments", [{}])
-    first = last[0] if last else {}
+    segments = p.get("dc_link", {}).get("segments", [])
+    first, last = (segments[0], segments[-1]) if segments else ({}, {})
     return {"thd_pct": p.get("thd_pct"), "tdd_pct": p.get("tdd_pct"),
             "ieee519": ("pass" if p["ieee519"]["pass"] else "fail") if "ieee519" in p else None,
             "failing_orders": " ".join(str(h) for h in p.get("ieee519", {}).get("failing_orders", [])) or "-",
             "i_L_thd_pct": p.get("thd_other_pct", {}).get("i_L"),
             "f_sw_hz": p.get("switching_frequency_hz"),
-            "vc_mean_v": last[-1].get("mean_v") if last else None,
-            "vc_ripple_v": last[-1].get("ripple_v") if last else None,
+            "vc_mean_v": last.get("mean_v"),
+            "vc_ripple_v": last.get("ripple_v"),
             "startup_overshoot_pct": first.get("overshoot_pct"),
             "startup_settling_s": first.get("settling_time_s")}
 

@@ -55,6 +55,8 @@ IS, IC, ILL, VCL, VC = range(5)
 """Indices of the circuit states."""
 GRID = 200
 """Duty grid: 201 points over [-1, 1]."""
+_MODE_W = {DIODE_POS: 1.0, DIODE_NEG: -1.0, BLOCKED: 0.0}
+"""The bridge output (fraction of Vc) of the inverter modes that do not follow the gates."""
 
 
 @dataclass(frozen=True)
@@ -157,13 +159,6 @@ class SapfPlant:
             raise ConfigError(src, "plant.source.harmonic_phase_rad", f"expected {n} values or none")
         if any(h < 2 for h in s["harmonic_orders"]):
             raise ConfigError(src, "plant.source.harmonic_orders", "expected orders of 2 or more")
-        rate = resolved["plant"]["rate_hz"]
-        for name, c in resolved["command"]["signals"].items():
-            if c["output"] == "pwm" and c["pwm_mode"] == "switching" and c["carrier_hz"] * 2 > rate:
-                raise ConfigError(src, f"command.signals.{name}.carrier_hz",
-                                  f"expected at most half the plant's rate (plant.rate_hz = {rate} Hz "
-                                  f"resolves switching instants to {1e6 / rate:g} us), "
-                                  f"got {c['carrier_hz']:g}")
 
     def __init__(self, parts: Mapping[str, Any], dt_s: float, substeps: int,
                  rng: np.random.Generator) -> None:
@@ -184,7 +179,7 @@ class SapfPlant:
 
     # -- the circuit as linear algebra --------------------------------------------------------
 
-    def _pcc_row(self, bridge: int, mode: int, w: float, load: int) -> np.ndarray:
+    def _pcc_row(self, bridge: int, mode: int, w: float) -> np.ndarray:
         """v_pcc as a row vector over z, for a topology; ``w`` the bridge output fraction."""
         c = self.circuit
         r = np.zeros(self.size)
@@ -202,7 +197,7 @@ class SapfPlant:
         return r / g
 
     def _w(self, mode: int, u_index: int) -> float:
-        return {DIODE_POS: 1.0, DIODE_NEG: -1.0, BLOCKED: 0.0}.get(mode, u_index / (GRID / 2) - 1.0)
+        return _MODE_W.get(mode, u_index / (GRID / 2) - 1.0)
 
     def _matrices(self, key: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
         """(A, G) of a topology: z' = A z, and the guards G z > 0 that end it."""
@@ -211,7 +206,7 @@ class SapfPlant:
         w = self._w(mode, u_index)
         n = self.size
         a = np.zeros((n, n))
-        v = self._pcc_row(bridge, mode, w, load)
+        v = self._pcc_row(bridge, mode, w)
         vs = np.zeros(n)
         for k, (order, amp, _) in enumerate(self.components):
             i = 5 + 2 * k
@@ -347,7 +342,7 @@ class SapfPlant:
         bridge, mode = int(x[5]), int(x[6])
         w = x[7] if mode == ACTIVE else self._w(mode, 0)
         z = np.array([*x[:5], *self._source_state(t)])
-        v_pcc = float(self._pcc_row(bridge, mode, w, 0) @ z)
+        v_pcc = float(self._pcc_row(bridge, mode, w) @ z)
         i_l = {OFF: 0.0, POS_: x[ILL], NEG: -x[ILL]}.get(bridge, x[IS] - x[IC])
         return self.v_source(t), v_pcc, i_l
 
@@ -365,12 +360,11 @@ class SapfPlant:
     # -- analysis of a run (called by the bridge's summary and report) -------------------------
 
     @classmethod
-    def short_circuit_ratio(cls, resolved: Mapping[str, Any], max_demand_a: float) -> float:
-        """Isc / IL at the PCC: Isc = Vpeak / (w Ls), both as peaks."""
+    def short_circuit_a(cls, resolved: Mapping[str, Any]) -> float:
+        """The PCC's short-circuit current, as a peak: Vpeak / (w Ls)."""
         p = resolved["plant"]
         w = 2.0 * math.pi * p["source"]["frequency_hz"]
-        isc = p["source"]["peak_v"] / (w * p["circuit"]["source_inductance_h"])
-        return isc / max_demand_a if max_demand_a > 0 else math.inf
+        return float(p["source"]["peak_v"] / (w * p["circuit"]["source_inductance_h"]))
 
     @classmethod
     def summarize(cls, plant: Any, ctrl: Any, resolved: Mapping[str, Any], n: int) -> dict[str, Any]:
@@ -379,9 +373,7 @@ class SapfPlant:
         fs = float(resolved["run"]["control_rate_hz"])
         f0 = float(resolved["plant"]["source"]["frequency_hz"])
         t, i_s = plant["t_s"][:n], plant["i_s"][:n]
-        series = power.thd_series(i_s, fs, f0)
-        demand = max((s[2] for s in series), default=0.0)
-        out = power.analyse(t, i_s, f0, fs, cls.short_circuit_ratio(resolved, demand),
+        out = power.analyse(t, i_s, f0, fs, cls.short_circuit_a(resolved),
                             [("i_L", plant["i_L"][:n]), ("v_s", plant["v_s"][:n]),
                              ("v_pcc", plant["v_pcc"][:n])])
         if out.get("windows"):
@@ -396,9 +388,9 @@ class SapfPlant:
     @classmethod
     def plots(cls, plant: Any, ctrl: Any, summary: Mapping[str, Any], run_dir: Any) -> list[Any]:
         """Waveforms, the source-current spectrum against IEEE 519, THD and Vc over time."""
-        import matplotlib
-        matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+
+        from hil_bridge.report import _save  # the report's figure saver (and its Agg backend)
         p = summary.get("power", {})
         if not p.get("windows"):
             return []
@@ -422,7 +414,6 @@ class SapfPlant:
             ax.legend(fontsize=7, loc="upper right")
             ax.grid(alpha=0.3)
         axes[-1].set_xlabel("t [s] (three cycles of the last THD window)")
-        fig.tight_layout()
         made.append(_save(fig, run_dir / "waveforms.png"))
         fig, ax = plt.subplots(figsize=(9, 3.5))
         orders = list(range(2, 51))
@@ -434,7 +425,6 @@ class SapfPlant:
         ax.set_title(f"source current, last 10-cycle window: THD {p['thd_pct']:.2f} %, "
                      f"TDD {p['tdd_pct']:.2f} %")
         ax.legend(fontsize=8)
-        fig.tight_layout()
         made.append(_save(fig, run_dir / "spectrum.png"))
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
         ts = [s[0] for s in p["thd_series"]]
@@ -451,13 +441,6 @@ class SapfPlant:
         a2.legend(fontsize=7)
         for ax in (a1, a2):
             ax.grid(alpha=0.3)
-        fig.tight_layout()
         made.append(_save(fig, run_dir / "thd.png"))
         return made
 
-
-def _save(fig: Any, path: Any) -> Any:
-    import matplotlib.pyplot as plt
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

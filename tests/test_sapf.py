@@ -13,6 +13,7 @@ from conftest import ROOT, hil
 from controller_node.sapf import DcLink, SapfController, SapfNominal
 from hil_bridge import config, power
 from hil_bridge.config import ConfigError
+from hil_bridge.launcher import write_config
 from hil_bridge.records import load_record
 from hil_bridge.runtime import ControllerCore, PlantCore, simulate
 from hil_bridge.summary import summarize
@@ -25,7 +26,7 @@ FS, F0 = 20000.0, 50.0
 def run_offline(tmp_path: Path, name: str, *overrides: str) -> dict:
     cfg = config.load(CONFIGS / name, list(overrides))
     tmp_path.mkdir(parents=True, exist_ok=True)
-    (tmp_path / "config.toml").write_text(__import__("tomli_w").dumps(dict(cfg.resolved)))
+    write_config(cfg, tmp_path)
     simulate(cfg, tmp_path)
     return summarize(tmp_path, "offline", cfg.run.control_rate_hz, cfg.run.name)
 
