@@ -14,9 +14,11 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-## run: fly the quadrotor along a helix under PID, plant and controller in two processes
+## run: the thesis's headline: SC-PSO against PID and SMC on the helix, ideal and over the
+## emulated DS1104 bench, every run over two processes in lockstep (about a minute)
 run: $(STAMP)
-	$(BIN)/hil run configs/quadrotor-pid.toml
+	$(BIN)/hil table configs/quadrotor-pid.toml configs/quadrotor-smc.toml configs/quadrotor-sc-pso.toml \
+	    --with-bench configs/quadrotor-pid-ds1104.toml --hil
 
 ## test: the whole test suite (end-to-end tests start real processes on loopback)
 test: $(STAMP)

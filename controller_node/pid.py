@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from controller_node.quadrotor_kernels import pid_term
+
 
 @dataclass(frozen=True)
 class PidGains:
@@ -19,8 +21,5 @@ def pid_step(g: PidGains, integral: float, e: float, e_dot: float, dt: float) ->
 
     The integral is clamped so that its contribution never exceeds ``integral_limit``.
     """
-    integral += e * dt
-    if g.ki > 0.0:
-        bound = g.integral_limit / g.ki
-        integral = min(max(integral, -bound), bound)
-    return integral, g.kp * e + g.ki * integral + g.kd * e_dot
+    integral, out = pid_term(g.kp, g.ki, g.kd, g.integral_limit, integral, e, e_dot, dt)
+    return integral, out

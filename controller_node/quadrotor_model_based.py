@@ -23,13 +23,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from controller_node.quadrotor_pid import (
-    QUAD_COMMAND,
-    QUAD_MEASUREMENT,
-    QuadrotorNominal,
-    attitude_references,
-    wrap_angle,
-)
+from controller_node.quadrotor_kernels import LOOPS, SC, SMC, cascade_step, sc_u, smc_u
+from controller_node.quadrotor_pid import QUAD_COMMAND, QUAD_MEASUREMENT, QuadrotorNominal, nominal_array
 from controller_node.trajectories import POSE_REFERENCE, POSE_TRAJECTORIES
 from hil_bridge.interfaces import ConfigTypes
 from hil_bridge.signals import SignalTable
@@ -45,8 +40,9 @@ class ScLoop:
 
 
 def sc_law(g: ScLoop, e: float, e_dot: float, xd_ddot: float, f: float, beta: float) -> float:
-    psi = g.lambda_1_s * e + e_dot
-    return (xd_ddot - f - g.lambda_1_s * e_dot - psi / g.t_s) / beta
+    """One loop's SC command (:func:`controller_node.quadrotor_kernels.sc_u`)."""
+    u: float = sc_u(g.lambda_1_s, g.t_s, e, e_dot, xd_ddot, f, beta)
+    return u
 
 
 @dataclass(frozen=True)
@@ -61,12 +57,9 @@ class SmcLoop:
 
 
 def smc_law(g: SmcLoop, e: float, e_dot: float, xd_ddot: float, f: float, beta: float) -> float:
-    s = g.lambda_1_s * e + e_dot
-    if g.boundary > 0.0:
-        switch = min(max(s / g.boundary, -1.0), 1.0)
-    else:
-        switch = 1.0 if s > 0.0 else -1.0 if s < 0.0 else 0.0
-    return (xd_ddot - f - g.lambda_1_s * e_dot - g.k1_1_s * s - g.k * switch) / beta
+    """One loop's SMC command (:func:`controller_node.quadrotor_kernels.smc_u`)."""
+    u: float = smc_u(g.lambda_1_s, g.k1_1_s, g.k, g.boundary, e, e_dot, xd_ddot, f, beta)
+    return u
 
 
 @dataclass(frozen=True)
@@ -88,7 +81,6 @@ class _Cascade:
     inputs: ClassVar[SignalTable] = QUAD_MEASUREMENT
     outputs: ClassVar[SignalTable] = QUAD_COMMAND
     references: ClassVar[SignalTable] = POSE_REFERENCE
-    loop_type: ClassVar[type]
 
     @classmethod
     def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
@@ -98,17 +90,26 @@ class _Cascade:
     params_type: ClassVar[type]
 
     def __init__(self, parts: Mapping[str, Any], dt_s: float, rng: np.random.Generator) -> None:
-        self.p = parts["params"]
         v: QuadrotorNominal = parts["vehicle"]
         a: AeroNominal = parts["aero"]
-        self.vehicle, self.trajectory = v, parts["trajectory"]
+        self.vehicle, self.trajectory, self.dt = v, parts["trajectory"], dt_s
         ix, iy, iz = v.inertia_x_kg_m2, v.inertia_y_kg_m2, v.inertia_z_kg_m2
         m = v.mass_kg
-        self.a = ((iy - iz) / ix, -a.rot_friction_x_n_m_s2 / ix,   # a1, a2
-                  (iz - ix) / iy, -a.rot_friction_y_n_m_s2 / iy,   # a4, a5
-                  (ix - iy) / iz, -a.rot_friction_z_n_m_s2 / iz,   # a7, a8
-                  -a.trans_drag_x_n_s_m / m, -a.trans_drag_y_n_s_m / m, -a.trans_drag_z_n_s_m / m)
-        self.b = (v.arm_length_m / ix, v.arm_length_m / iy, 1.0 / iz)
+        self.model = np.array([
+            (iy - iz) / ix, -a.rot_friction_x_n_m_s2 / ix,   # a1, a2
+            (iz - ix) / iy, -a.rot_friction_y_n_m_s2 / iy,   # a4, a5
+            (ix - iy) / iz, -a.rot_friction_z_n_m_s2 / iz,   # a7, a8
+            -a.trans_drag_x_n_s_m / m, -a.trans_drag_y_n_s_m / m, -a.trans_drag_z_n_s_m / m,
+            v.arm_length_m / ix, v.arm_length_m / iy, 1.0 / iz])  # b1, b2, b3
+        self.gains = np.array([self.gain_row(getattr(parts["params"], n)) for n in LOOPS])
+        self.nominal = nominal_array(v)
+        self._integrals = np.zeros(6)  # unused: these laws hold no state
+
+    law_kind: ClassVar[int]
+
+    @staticmethod
+    def gain_row(loop: Any) -> list[float]:
+        raise NotImplementedError
 
     def initial_state(self) -> tuple[()]:
         return ()
@@ -119,22 +120,14 @@ class _Cascade:
 
     def step(self, state: tuple[()], y: Sequence[float], ref: Sequence[float],
              t: float) -> tuple[tuple[()], list[float]]:
-        p, law = self.p, self.law
-        a1, a2, a4, a5, a7, a8, a9, a10, a11 = self.a
-        b1, b2, b3 = self.b
-        vx, vy, vz, dphi, dth, dpsi = y[6], y[7], y[8], y[9], y[10], y[11]
-        ux = law(p.x, y[0] - ref[0], vx - ref[4], ref[8], a9 * vx, 1.0)
-        uy = law(p.y, y[1] - ref[1], vy - ref[5], ref[9], a10 * vy, 1.0)
-        uz = law(p.z, y[2] - ref[2], vz - ref[6], ref[10], a11 * vz, 1.0)
-        u1, phi_d, th_d = attitude_references(self.vehicle.mass_kg, ux, uy, uz, ref[3],
-                                              self.vehicle.max_tilt_rad)
-        u2 = law(p.phi, y[3] - phi_d, dphi, 0.0, a1 * dth * dpsi + a2 * dphi * dphi, b1)
-        u3 = law(p.theta, y[4] - th_d, dth, 0.0, a4 * dphi * dpsi + a5 * dth * dth, b2)
-        u4 = law(p.psi, wrap_angle(y[5] - ref[3]), dpsi - ref[7], ref[11],
-                 a7 * dphi * dth + a8 * dpsi * dpsi, b3)
-        return state, [min(u1, self.vehicle.max_thrust_n), u2, u3, u4]
+        u = cascade_step(self.law_kind, self.gains, self.model, self.nominal, self._integrals,
+                         np.asarray(y, float), np.asarray(ref, float), self.dt)
+        return state, u.tolist()
 
-    law: Any
+    @classmethod
+    def simulate_swarm(cls, cfgs: Sequence[Any]) -> Any:
+        from controller_node.quadrotor_swarm import simulate_swarm
+        return simulate_swarm(cfgs)
 
 
 @dataclass(frozen=True)
@@ -164,12 +157,20 @@ class SmcCascadeParams:
 
 class QuadrotorScCascade(_Cascade):
     params_type = ScCascadeParams
-    law = staticmethod(sc_law)
+    law_kind = SC
+
+    @staticmethod
+    def gain_row(loop: ScLoop) -> list[float]:
+        return [loop.lambda_1_s, loop.t_s, 0.0, 0.0]
 
 
 class QuadrotorSmcCascade(_Cascade):
     params_type = SmcCascadeParams
-    law = staticmethod(smc_law)
+    law_kind = SMC
+
+    @staticmethod
+    def gain_row(loop: SmcLoop) -> list[float]:
+        return [loop.lambda_1_s, loop.k1_1_s, loop.k, loop.boundary]
 
 
 

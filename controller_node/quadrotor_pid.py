@@ -15,16 +15,15 @@ terms (that is what the model-based SMC and SC laws do).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
 
-from controller_node.pid import PidGains, pid_step
+from controller_node.pid import PidGains
+from controller_node.quadrotor_kernels import LOOPS, PID, cascade_step
 from controller_node.trajectories import POSE_REFERENCE, POSE_TRAJECTORIES
-from hil_bridge.constants import GRAVITY_M_S2
 from hil_bridge.interfaces import ConfigTypes
 from hil_bridge.signals import SignalTable
 
@@ -62,23 +61,6 @@ class PidCascadeParams:
     psi: PidGains = PidGains(kp=36.0, ki=0.0, kd=12.0)
 
 
-def wrap_angle(a: float) -> float:
-    """``a`` folded into [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def attitude_references(m: float, vx: float, vy: float, vz: float, psi_d: float,
-                        max_tilt: float) -> tuple[float, float, float]:
-    """(U1, phi_d, theta_d) that realise the accelerations (vx, vy, vz) at yaw psi_d."""
-    u1 = m * math.sqrt(vx * vx + vy * vy + (vz + GRAVITY_M_S2) ** 2)
-    ux, uy = m * vx / u1, m * vy / u1
-    lim = math.sin(max_tilt)
-    sp, cp = math.sin(psi_d), math.cos(psi_d)
-    phi_d = math.asin(min(max(ux * sp - uy * cp, -lim), lim))
-    th_d = math.asin(min(max((ux * cp + uy * sp) / math.cos(phi_d), -lim), lim))
-    return u1, phi_d, th_d
-
-
 class QuadrotorPidCascade:
     inputs: ClassVar[SignalTable] = QUAD_MEASUREMENT
     outputs: ClassVar[SignalTable] = QUAD_COMMAND
@@ -88,11 +70,17 @@ class QuadrotorPidCascade:
     def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
         return {"params": PidCascadeParams, "vehicle": QuadrotorNominal, "trajectory": POSE_TRAJECTORIES}
 
+    law_kind: ClassVar[int] = PID
+
     def __init__(self, parts: Mapping[str, Any], dt_s: float, rng: np.random.Generator) -> None:
-        self.gains: PidCascadeParams = parts["params"]
+        g: PidCascadeParams = parts["params"]
         self.vehicle: QuadrotorNominal = parts["vehicle"]
         self.trajectory = parts["trajectory"]
         self.dt = dt_s
+        self.gains = np.array([[(loop := getattr(g, n)).kp, loop.ki, loop.kd, loop.integral_limit]
+                               for n in LOOPS])
+        self.model = np.zeros(12)  # PID cancels no model terms
+        self.nominal = nominal_array(self.vehicle)
 
     def initial_state(self) -> tuple[float, ...]:
         return (0.0,) * 6  # the six integrals
@@ -103,20 +91,18 @@ class QuadrotorPidCascade:
 
     def step(self, state: tuple[float, ...], y: Sequence[float], ref: Sequence[float],
              t: float) -> tuple[tuple[float, ...], list[float]]:
-        g, v, dt = self.gains, self.vehicle, self.dt
-        i_x, i_y, i_z, i_phi, i_th, i_psi = state
-        i_x, ax = pid_step(g.x, i_x, ref[0] - y[0], ref[4] - y[6], dt)
-        i_y, ay = pid_step(g.y, i_y, ref[1] - y[1], ref[5] - y[7], dt)
-        i_z, az = pid_step(g.z, i_z, ref[2] - y[2], ref[6] - y[8], dt)
-        u1, phi_d, th_d = attitude_references(v.mass_kg, ax + ref[8], ay + ref[9], az + ref[10],
-                                              ref[3], v.max_tilt_rad)
-        i_phi, a_phi = pid_step(g.phi, i_phi, phi_d - y[3], -y[9], dt)
-        i_th, a_th = pid_step(g.theta, i_th, th_d - y[4], -y[10], dt)
-        i_psi, a_psi = pid_step(g.psi, i_psi, wrap_angle(ref[3] - y[5]), ref[7] - y[11], dt)
-        command = [
-            min(u1, v.max_thrust_n),
-            a_phi * v.inertia_x_kg_m2 / v.arm_length_m,
-            a_th * v.inertia_y_kg_m2 / v.arm_length_m,
-            a_psi * v.inertia_z_kg_m2,
-        ]
-        return (i_x, i_y, i_z, i_phi, i_th, i_psi), command
+        integrals = np.array(state)
+        u = cascade_step(PID, self.gains, self.model, self.nominal, integrals, np.asarray(y, float),
+                         np.asarray(ref, float), self.dt)
+        return tuple(integrals.tolist()), u.tolist()
+
+    @classmethod
+    def simulate_swarm(cls, cfgs: Sequence[Any]) -> Any:
+        from controller_node.quadrotor_swarm import simulate_swarm
+        return simulate_swarm(cfgs)
+
+
+def nominal_array(v: QuadrotorNominal) -> np.ndarray:
+    """The vehicle figures as :func:`controller_node.quadrotor_kernels.cascade_step` takes them."""
+    return np.array([v.mass_kg, v.arm_length_m, v.inertia_x_kg_m2, v.inertia_y_kg_m2, v.inertia_z_kg_m2,
+                     v.max_tilt_rad, v.max_thrust_n])

@@ -1,14 +1,20 @@
 """Reference trajectories for the quadrotor: pure functions of time.
 
 Each returns, in the order of ``POSE_REFERENCE``, the desired x, y, z, psi, their first and their
-second derivatives, so that the laws can feed the reference's acceleration forward.
+second derivatives, so that the laws can feed the reference's acceleration forward. The
+arithmetic is :func:`controller_node.quadrotor_kernels.pose_reference` (compiled, shared with the
+tuner's swarm kernel); each class gives its ``code`` and its parameters as ``q``.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
+from functools import cached_property
+from typing import ClassVar
 
+import numpy as np
+
+from controller_node.quadrotor_kernels import HELIX, STEP, VTOL, pose_reference
 from hil_bridge.signals import SignalTable
 
 _AXES = (("x", "m"), ("y", "m"), ("z", "m"), ("psi", "rad"))
@@ -30,12 +36,16 @@ class Helix:
     z0_m: float = 0.0
     yaw_rad: float = 0.0
 
+    code: ClassVar[int] = HELIX
+
+    @cached_property
+    def q(self) -> np.ndarray:
+        return np.array([self.radius_m, self.angular_rate_rad_s, self.climb_rate_m_s, self.z0_m,
+                         self.yaw_rad])
+
     def reference(self, t: float) -> list[float]:
-        r, w = self.radius_m, self.angular_rate_rad_s
-        c, s = math.cos(w * t), math.sin(w * t)
-        return [r * c, r * s, self.z0_m + self.climb_rate_m_s * t, self.yaw_rad,
-                -r * w * s, r * w * c, self.climb_rate_m_s, 0.0,
-                -r * w * w * c, -r * w * w * s, 0.0, 0.0]
+        ref: list[float] = pose_reference(self.code, self.q, t).tolist()
+        return ref
 
 
 @dataclass(frozen=True)
@@ -47,15 +57,15 @@ class Step:
     target: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 0.0)
     at_s: float = field(default=1.0, metadata={"min": 0.0})
 
+    code: ClassVar[int] = STEP
+
+    @cached_property
+    def q(self) -> np.ndarray:
+        return np.array([*self.start, *self.target, self.at_s])
+
     def reference(self, t: float) -> list[float]:
-        pose = self.target if t >= self.at_s else self.start
-        return [*pose, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-
-
-def _min_jerk(s: float) -> tuple[float, float, float]:
-    """Position, velocity and acceleration of the quintic 10s^3 - 15s^4 + 6s^5 on s in [0, 1]."""
-    s = min(max(s, 0.0), 1.0)
-    return (s**3 * (10 - 15 * s + 6 * s * s), 30 * s * s * (1 - s) ** 2, 60 * s * (1 - s) * (1 - 2 * s))
+        ref: list[float] = pose_reference(self.code, self.q, t).tolist()
+        return ref
 
 
 @dataclass(frozen=True)
@@ -68,16 +78,15 @@ class VerticalTakeoffLanding:
     climb_s: float = field(default=3.0, metadata={"min_exclusive": 0.0})
     hold_s: float = field(default=4.0, metadata={"min": 0.0})
 
+    code: ClassVar[int] = VTOL
+
+    @cached_property
+    def q(self) -> np.ndarray:
+        return np.array([self.height_m, self.takeoff_at_s, self.climb_s, self.hold_s])
+
     def reference(self, t: float) -> list[float]:
-        h, d = self.height_m, self.climb_s
-        land_at = self.takeoff_at_s + d + self.hold_s
-        if t < land_at:
-            p, v, a = _min_jerk((t - self.takeoff_at_s) / d)
-            z, vz, az = h * p, h * v / d, h * a / (d * d)
-        else:
-            p, v, a = _min_jerk((t - land_at) / d)
-            z, vz, az = h * (1 - p), -h * v / d, -h * a / (d * d)
-        return [0.0, 0.0, z, 0.0, 0.0, 0.0, vz, 0.0, 0.0, 0.0, az, 0.0]
+        ref: list[float] = pose_reference(self.code, self.q, t).tolist()
+        return ref
 
 
 POSE_TRAJECTORIES: dict[str, type] = {"helix": Helix, "step": Step, "vtol": VerticalTakeoffLanding}

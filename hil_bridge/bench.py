@@ -111,23 +111,38 @@ def chain_cost_us(n: int) -> tuple[float, float]:
     return costs[0], costs[1]
 
 
-def swarm_seconds(particles: int, sim_s: float) -> tuple[float, float]:
-    """Seconds to evaluate one swarm of SC-tuning particles at once (the tuner's process pool)
-    and one after the other in this process, the same positions in both."""
+def swarm_seconds(particles: int, sim_s: float) -> tuple[float, float, float]:
+    """Seconds to evaluate one swarm of SC-tuning particles: at once in the compiled kernel
+    (after one warm-up call, which loads or compiles it), over the tuner's process pool, and one
+    after the other through the offline loop in this process; the same positions in all three."""
     from hil_bridge.tune import SwarmEvaluator
-    cfg = config.load(CONFIG.with_name("quadrotor-sc.toml"), [f"run.duration_s={sim_s}"])
+    cfg = config.load(CONFIG.with_name("quadrotor-sc.toml"),
+                      [f"run.duration_s={sim_s}", "tune.duration_s=0.0"])
     keys = list(cfg.tune.variables)
     lo = np.array([cfg.tune.variables[k][0] for k in keys])
     hi = np.array([cfg.tune.variables[k][1] for k in keys])
     xs = lo + np.random.default_rng(0).random((particles, len(keys))) * (hi - lo)
     times = []
-    for workers in (cfg.tune.workers, 1):
-        evaluator = SwarmEvaluator(cfg, workers)
+    for workers, batched in ((cfg.tune.workers, True), (cfg.tune.workers, False), (1, False)):
+        evaluator = SwarmEvaluator(cfg, workers, batched=batched)
+        if batched:
+            evaluator(xs[:2])
         t0 = time.perf_counter()
         evaluator(xs)
         times.append(time.perf_counter() - t0)
         evaluator.close()
-    return times[0], times[1]
+    return times[0], times[1], times[2]
+
+
+def tuning_seconds() -> tuple[float, int, int]:
+    """Wall time of the shipped SC-PSO tuning (``hil tune configs/quadrotor-sc.toml``), with its
+    particles and iterations."""
+    from hil_bridge.tune import tune
+    cfg = config.load(CONFIG.with_name("quadrotor-sc.toml"))
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        tune(cfg, CONFIG.with_name("quadrotor-sc.toml"), quiet=True, out=Path(tmp) / "sc-pso.toml")
+        return time.perf_counter() - t0, cfg.tune.particles, cfg.tune.iterations
 
 
 def plant_cost_us(n: int) -> float:
@@ -194,10 +209,15 @@ def main(quick: bool = False) -> int:
     print(f"   {chains:.1f} us per tick against {ideal:.1f} us with ideal chains: "
           f"{chains - ideal:.1f} us added")
 
-    at_once, serial = swarm_seconds(30 if not quick else 4, 10.0 if not quick else 1.0)
+    at_once, pool, serial = swarm_seconds(30 if not quick else 4, 10.0 if not quick else 1.0)
     print(f"\n4. a swarm of {30 if not quick else 4} SC-tuning particles, {10 if not quick else 1} s "
-          "helix each: at once (process pool) against one after the other")
-    print(f"   {at_once:.2f} s against {serial:.2f} s: {serial / at_once:.2f} times faster")
+          "helix each, against one after the other through the offline loop")
+    print(f"   one after the other {serial:.2f} s; process pool {pool:.2f} s ({serial / pool:.2f} times "
+          f"faster); compiled swarm kernel {at_once:.2f} s ({serial / at_once:.1f} times faster)")
+    if not quick:
+        wall, particles, iterations = tuning_seconds()
+        print(f"   the shipped SC-PSO tuning ({particles} particles, {iterations} iterations, 10 s helix): "
+              f"{wall:.1f} s")
 
     pp = pingpong(same, same, n_pp)
     cost = plant_cost_us(2000 if quick else 20000)

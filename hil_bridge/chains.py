@@ -24,7 +24,7 @@ import math
 import tomllib
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -371,3 +371,12 @@ class CommandIn:
 
     def saturations(self) -> int:
         return self.bank.saturations()
+
+
+def ideal_chains(measure: Mapping[str, MeasureSpec], command: Mapping[str, CommandSpec],
+                 up: ImpairmentSpec, down: ImpairmentSpec) -> bool:
+    """Whether every signal crosses both boards and the link unchanged, in the tick it was sent:
+    no sensor model, converter, PWM or ESC, and no delay, jitter, loss or duplication."""
+    plain = MeasureSpec()
+    return (all(replace(s, safe_value=0.0) == plain for s in measure.values())
+            and all(s.output == IDEAL for s in command.values()) and up.ideal and down.ideal)

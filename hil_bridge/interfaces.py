@@ -8,7 +8,7 @@ I/O, so the same objects run offline, across two processes, and against a foreig
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar, NamedTuple, Protocol
 
 import numpy as np
 
@@ -71,3 +71,18 @@ class ControlLaw(Protocol):
              t: float) -> tuple[Any, list[float]]:
         """(state, measurement, reference, time) -> (new state, command)."""
         ...
+
+
+class SwarmFlight(NamedTuple):
+    """What a law's optional classmethod ``simulate_swarm(cfgs)`` returns: one offline run per
+    configuration, flown at once (the tuner's batched swarm evaluation). The law returns None
+    for configurations it cannot fly that way; the tuner then runs them one by one."""
+
+    states: np.ndarray
+    """(runs, ticks, plant states): the plant state at the start of each tick."""
+    references: np.ndarray
+    """(runs, ticks, references + extras), as the law's record row has them."""
+    commands: np.ndarray
+    """(runs, ticks, law outputs)."""
+    diverged: np.ndarray
+    """(runs,) bool: the run's state or command went non-finite (it costs DIVERGED_COST)."""

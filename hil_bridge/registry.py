@@ -6,6 +6,7 @@ Built-in and third-party plugins register under the entry-point groups ``hil.pla
 
 from __future__ import annotations
 
+import functools
 import importlib
 from importlib.metadata import entry_points
 
@@ -14,7 +15,13 @@ GROUPS = {"plant": "hil.plants", "law": "hil.laws"}
 
 def known(kind: str) -> dict[str, str]:
     """Registry key -> dotted path for ``kind`` ("plant" or "law")."""
-    return {ep.name: ep.value for ep in entry_points(group=GROUPS[kind])}
+    return dict(_entry_points(kind))
+
+
+@functools.cache
+def _entry_points(kind: str) -> tuple[tuple[str, str], ...]:
+    """Read once per process: scanning the installed distributions costs milliseconds."""
+    return tuple((ep.name, ep.value) for ep in entry_points(group=GROUPS[kind]))
 
 
 def resolve(kind: str, name: str) -> type:

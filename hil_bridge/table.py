@@ -91,14 +91,31 @@ def table(paths: list[Path], overrides: list[str], bench: Path | None, hil: bool
     def fmt(v: Any) -> str:
         return "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
 
-    md = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    md += ["| " + " | ".join(fmt(r.get(c)) for c in columns) + " |" for r in rows]
+    shown = [c for c in columns if any(r.get(c) is not None for r in rows)]  # not the step metrics of a helix
+    md = ["| " + " | ".join(shown) + " |", "|" + "---|" * len(shown)]
+    md += ["| " + " | ".join(fmt(r.get(c)) for c in shown) + " |" for r in rows]
     (out_dir / "table.md").write_text("\n".join(md) + "\n")
     _overlay(runs, out_dir / "errors-overlay.png")
-    widths = [max(len(c), *(len(fmt(r.get(c))) for r in rows)) for c in columns]
-    lines = ["  ".join(c.rjust(w) for c, w in zip(columns, widths))]
-    lines += ["  ".join(fmt(r.get(c)).rjust(w) for c, w in zip(columns, widths)) for r in rows]
+    widths = [max(len(c), *(len(fmt(r.get(c))) for r in rows)) for c in shown]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(shown, widths))]
+    lines += ["  ".join(fmt(r.get(c)).rjust(w) for c, w in zip(shown, widths)) for r in rows]
+    lines += ranking(rows)
     lines += [f"written: {out_dir / 'table.csv'}, {out_dir / 'table.md'}, {out_dir / 'errors-overlay.png'}"]
+    return lines
+
+
+def ranking(rows: list[dict[str, Any]]) -> list[str]:
+    """One line per setting: the config with the lowest ITAE on each axis, and the smoothest."""
+    if len({r["config"] for r in rows}) < 2 or "itae" not in rows[0]:
+        return []
+    lines = []
+    for setting in dict.fromkeys(r["setting"] for r in rows):
+        mine = [r for r in rows if r["setting"] == setting and r["itae"] is not None]
+        best = {axis: min((r for r in mine if r["axis"] == axis), key=lambda r: r["itae"])["config"]
+                for axis in dict.fromkeys(r["axis"] for r in mine)}
+        smooth = min(mine, key=lambda r: r["chattering"])["config"]
+        lines.append(f"{setting}: lowest ITAE " + ", ".join(f"{a} {c}" for a, c in best.items())
+                     + f"; least chattering {smooth}")
     return lines
 
 

@@ -3,7 +3,8 @@ config values, on offline runs.
 
 The PSO is a general tool (:func:`pso` minimises any batch cost over a box). ``hil tune`` uses
 it on the cost the config's ``[tune]`` section names: the sum over ``axes`` of ITAE, ISE or IAE
-of the tracking error, plus penalties. A swarm is evaluated at once, particles spread over a
+of the tracking error, plus penalties. A swarm is evaluated at once: in one compiled call when the
+law can fly its configurations that way (the quadrotor cascades on an ideal bench), else over a
 process pool. A run that diverges costs :data:`DIVERGED_COST`.
 """
 
@@ -24,8 +25,10 @@ import numpy as np
 import tomli_w
 
 from hil_bridge import config, metrics
+from hil_bridge.compiled import set_threads
 from hil_bridge.config import Config, TuneSection
 from hil_bridge.runtime import ControllerCore, Diverged, PlantCore
+from hil_bridge.signals import SignalTable
 
 DIVERGED_COST = 1e12
 
@@ -88,10 +91,12 @@ def pso(cost: Callable[[np.ndarray], np.ndarray], lo: Sequence[float], hi: Seque
 # The cost of one configuration: an offline run without records
 
 
-def _axis_sources(plant: PlantCore, ctrl: ControllerCore, axis: str) -> tuple[int, int]:
+def _axis_sources(cfg: Config, axis: str) -> tuple[int, int]:
     """(index in the plant state, index in the law's references + extras) of a tuned axis."""
-    return (plant.model.state.index(axis),
-            (ctrl.law.references + ctrl.extras).index(f"{axis}_ref"))
+    law: Any = cfg.controller.cls
+    plant: Any = cfg.plant.cls
+    return (plant.state.index(axis),
+            (law.references + getattr(law, "extras", SignalTable(()))).index(f"{axis}_ref"))
 
 
 def run_cost(cfg: Config, tune: TuneSection) -> float:
@@ -101,38 +106,41 @@ def run_cost(cfg: Config, tune: TuneSection) -> float:
     recorded extras (the filter's current loop: ``i_c`` against ``i_c_ref``).
     """
     plant, ctrl = PlantCore(cfg), ControllerCore(cfg)
-    axes = [_axis_sources(plant, ctrl, a) for a in tune.axes]
     n = cfg.run.ticks
-    truth = np.empty((n, len(axes)))
-    ref = np.empty((n, len(axes)))
     n_in, n_ref, n_out = len(ctrl.law.inputs), len(ctrl.law.references), len(ctrl.law.outputs)
+    states = np.empty((n, len(plant.model.state)))
+    refs = np.empty((n, n_ref + len(ctrl.extras)))
     commands = np.empty((n, n_out))
-    thd_i = plant.model.state.index(tune.thd_signal) if tune.thd_weight else -1
-    thd_x = np.empty(n if tune.thd_weight else 0)
     x = plant.model.initial_state()
     try:
         for k in range(n):
             wire_u, row = ctrl.step(k, plant.outbound(x, k))
             plant.inbound(k, wire_u)
             timeline = plant.timeline(k)
-            r = row[3 + n_in:3 + n_in + n_ref] + row[3 + n_in + n_ref + n_out:]
-            for j, (si, ri) in enumerate(axes):
-                truth[k, j], ref[k, j] = x[si], r[ri]
+            states[k] = x
+            refs[k] = row[3 + n_in:3 + n_in + n_ref] + row[3 + n_in + n_ref + n_out:]
             commands[k] = row[3 + n_in + n_ref:3 + n_in + n_ref + n_out]
-            if thd_i >= 0:
-                thd_x[k] = x[thd_i]
             x = plant.advance(x, timeline, k)
     except Diverged:
         return DIVERGED_COST
-    t = np.arange(n) / cfg.run.control_rate_hz
+    return flight_cost(cfg, tune, states, refs, commands)
+
+
+def flight_cost(cfg: Config, tune: TuneSection, states: np.ndarray, refs: np.ndarray,
+                commands: np.ndarray) -> float:
+    """The cost of one run's records (rows: ticks; columns as in :class:`SwarmFlight`)."""
+    t = np.arange(cfg.run.ticks) / cfg.run.control_rate_hz
     total = 0.0
     overshoot = 0.0
-    for j, _ in enumerate(axes):
-        m = metrics.tracking(t, ref[:, j], truth[:, j])
+    for axis in tune.axes:
+        si, ri = _axis_sources(cfg, axis)
+        m = metrics.tracking(t, refs[:, ri], states[:, si])
         total += float(m[tune.cost] or 0.0)
         overshoot = max(overshoot, float(m["overshoot_pct"] or 0.0))
     if tune.thd_weight:
         from hil_bridge import power
+        plant: Any = cfg.plant.cls
+        thd_x = states[:, plant.state.index(tune.thd_signal)]
         windows = power.thd_series(thd_x, cfg.run.control_rate_hz, tune.thd_fundamental_hz)
         total += tune.thd_weight * (float(windows[-1][1]) if windows else 100.0)
     if tune.chattering_weight:
@@ -162,21 +170,37 @@ def _evaluate(job: tuple[dict[str, Any], list[str], list[float], str]) -> float:
 
 
 class SwarmEvaluator:
-    """Costs of a whole swarm at once, over a process pool (or in this process with 1 worker)."""
+    """Costs of a whole swarm at once: flown in one compiled call where the law offers it
+    (``simulate_swarm``, on ``workers`` threads), else over a process pool of ``workers``
+    (or in this process with 1 worker). ``batched = False`` forces the pool."""
 
-    def __init__(self, cfg: Config, workers: int) -> None:
+    def __init__(self, cfg: Config, workers: int, batched: bool = True) -> None:
         self.resolved = dict(copy.deepcopy(dict(cfg.resolved)))
         if cfg.tune.duration_s > 0:  # tune on a shorter scenario than the run's
             self.resolved["run"]["duration_s"] = cfg.tune.duration_s
         self.keys = list(cfg.tune.variables)
         self.src = cfg.source
         self.workers = workers
-        self.pool = multiprocessing.get_context("fork").Pool(workers) if workers > 1 else None
+        self.batch = getattr(cfg.controller.cls, "simulate_swarm", None) if batched else None
+        self.pool: Any = None
         self.evaluations = 0
+        self.batched_evaluations = 0
 
     def __call__(self, xs: np.ndarray) -> np.ndarray:
-        jobs = [(self.resolved, self.keys, [float(v) for v in x], self.src) for x in np.atleast_2d(xs)]
-        self.evaluations += len(jobs)
+        rows = [[float(v) for v in x] for x in np.atleast_2d(xs)]
+        self.evaluations += len(rows)
+        if self.batch is not None:
+            cfgs = [with_values(self.resolved, self.keys, r, self.src) for r in rows]
+            set_threads(self.workers)
+            flight = self.batch(cfgs)
+            if flight is not None:
+                self.batched_evaluations += len(rows)
+                return np.array([DIVERGED_COST if flight.diverged[i] else
+                                 flight_cost(c, c.tune, flight.states[i], flight.references[i],
+                                             flight.commands[i]) for i, c in enumerate(cfgs)])
+        jobs = [(self.resolved, self.keys, r, self.src) for r in rows]
+        if self.workers > 1 and self.pool is None:
+            self.pool = multiprocessing.get_context("fork").Pool(self.workers)
         costs = self.pool.map(_evaluate, jobs) if self.pool else [_evaluate(j) for j in jobs]
         return np.asarray(costs)
 

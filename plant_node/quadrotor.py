@@ -21,10 +21,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from hil_bridge.compiled import kernel
 from hil_bridge.constants import GRAVITY_M_S2
 from hil_bridge.interfaces import ConfigTypes
 from hil_bridge.signals import SignalTable
-from plant_node.integrators import INTEGRATORS, Derivatives
+from plant_node.integrators import Derivatives
 
 POSITIVE = {"min_exclusive": 0.0}
 NON_NEGATIVE = {"min": 0.0}
@@ -53,7 +54,7 @@ class QuadrotorParams:
     rotor_speed_min_rad_s: float = field(default=0.0, metadata=NON_NEGATIVE)
     rotor_speed_max_rad_s: float = field(default=400.0, metadata=POSITIVE)
     """About twice the hover speed (~200 rad/s), i.e. four times the hover thrust."""
-    integrator: str = field(default="rk4", metadata={"choices": tuple(INTEGRATORS)})
+    integrator: str = field(default="rk4", metadata={"choices": ("rk4", "euler")})
 
     def hover_speed_rad_s(self) -> float:
         """w = sqrt(m g / 4 b): the rotor speed at which thrust balances weight."""
@@ -83,59 +84,107 @@ def euler_coefficients(p: Any) -> tuple[float, ...]:
             -p.trans_drag_x_n_s_m / m, -p.trans_drag_y_n_s_m / m, -p.trans_drag_z_n_s_m / m)
 
 
-def make_derivatives(p: QuadrotorParams) -> Derivatives:
-    """The model as a pure function ``f(t, x, w_cmd) -> x'`` with the parameters bound.
+def coefficients(p: QuadrotorParams) -> np.ndarray:
+    """The model's constants as :func:`derivatives` takes them:
+    (a1..a11, b1, b2, b3, b, d, m, 1/tau, g)."""
+    b1, b2, b3 = (p.arm_length_m / p.inertia_x_kg_m2, p.arm_length_m / p.inertia_y_kg_m2,
+                  1.0 / p.inertia_z_kg_m2)
+    return np.array([*euler_coefficients(p), b1, b2, b3, p.thrust_coeff_n_s2, p.drag_coeff_n_m_s2,
+                     p.mass_kg, 1.0 / p.motor_tau_s, GRAVITY_M_S2])
 
-    ``x`` is laid out as ``QuadrotorPlant.state``; ``w_cmd`` holds the four rotor speed commands
-    (rad/s), already clipped by the mixer.
+
+def mixer_coefficients(p: QuadrotorParams) -> np.ndarray:
+    """(b, d, w_min^2, w_max^2), as :func:`mix_speeds` takes them."""
+    return np.array([p.thrust_coeff_n_s2, p.drag_coeff_n_m_s2, p.rotor_speed_min_rad_s ** 2,
+                     p.rotor_speed_max_rad_s ** 2])
+
+
+@kernel
+def derivatives(x: np.ndarray, w_cmd: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """x' of the model: ``x`` laid out as ``QuadrotorPlant.state``, ``w_cmd`` the four rotor speed
+    commands (rad/s, already clipped by the mixer), ``c`` from :func:`coefficients`."""
+    a1, a2, a3, a4, a5, a6 = c[0], c[1], c[2], c[3], c[4], c[5]
+    a7, a8, a9, a10, a11 = c[6], c[7], c[8], c[9], c[10]
+    b1, b2, b3, b, d, m, inv_tau, g = c[11], c[12], c[13], c[14], c[15], c[16], c[17], c[18]
+    phi, th, psi = x[3], x[4], x[5]
+    vx, vy, vz, dphi, dth, dpsi = x[6], x[7], x[8], x[9], x[10], x[11]
+    w1, w2, w3, w4 = x[12], x[13], x[14], x[15]
+    s1, s2, s3, s4 = w1 * w1, w2 * w2, w3 * w3, w4 * w4
+    u1 = b * (s1 + s2 + s3 + s4)
+    u2 = b * (s4 - s2)
+    u3 = b * (s3 - s1)
+    u4 = d * (-s1 + s2 - s3 + s4)
+    wr = w1 - w2 + w3 - w4
+    cphi, sphi, cth, sth = math.cos(phi), math.sin(phi), math.cos(th), math.sin(th)
+    cpsi, spsi = math.cos(psi), math.sin(psi)
+    thrust = u1 / m
+    out = np.empty(16)
+    out[0], out[1], out[2], out[3], out[4], out[5] = vx, vy, vz, dphi, dth, dpsi
+    out[6] = a9 * vx + (cphi * sth * cpsi + sphi * spsi) * thrust
+    out[7] = a10 * vy + (cphi * sth * spsi - sphi * cpsi) * thrust
+    out[8] = a11 * vz + cphi * cth * thrust - g
+    out[9] = a1 * dth * dpsi + a2 * dphi * dphi + a3 * wr * dth + b1 * u2
+    out[10] = a4 * dphi * dpsi + a5 * dth * dth + a6 * wr * dphi + b2 * u3
+    out[11] = a7 * dphi * dth + a8 * dpsi * dpsi + b3 * u4
+    for i in range(4):
+        out[12 + i] = (w_cmd[i] - x[12 + i]) * inv_tau
+    return out
+
+
+RK4, EULER = 0, 1
+METHODS = {"rk4": RK4, "euler": EULER}
+
+
+@kernel
+def advance_state(x: np.ndarray, w_cmd: np.ndarray, c: np.ndarray, h: float, n: int,
+                  method: int) -> np.ndarray:
+    """``n`` fixed steps ``h`` of the model with ``w_cmd`` held: classical RK4, or explicit Euler
+    (kept for checking RK4's order)."""
+    for _ in range(n):
+        k1 = derivatives(x, w_cmd, c)
+        if method == EULER:
+            x = x + h * k1
+            continue
+        half = 0.5 * h
+        k2 = derivatives(x + half * k1, w_cmd, c)
+        k3 = derivatives(x + half * k2, w_cmd, c)
+        k4 = derivatives(x + h * k3, w_cmd, c)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+@kernel
+def mix_speeds(u: np.ndarray, mc: np.ndarray) -> np.ndarray:
+    """Invert the rotor map: (U1, U2, U3, U4) -> rotor speed commands w1..w4 in rad/s.
+
+    Solves ``U1 = b sum(w^2)``, ``U2 = b (w4^2 - w2^2)``, ``U3 = b (w3^2 - w1^2)``,
+    ``U4 = d (-w1^2 + w2^2 - w3^2 + w4^2)`` for w^2, then clips w^2 to the speed limits
+    (``mc`` from :func:`mixer_coefficients`).
     """
-    a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11 = euler_coefficients(p)
-    ix, iy, iz, m = p.inertia_x_kg_m2, p.inertia_y_kg_m2, p.inertia_z_kg_m2, p.mass_kg
-    b1, b2, b3 = p.arm_length_m / ix, p.arm_length_m / iy, 1.0 / iz
-    b, d, g, inv_tau = p.thrust_coeff_n_s2, p.drag_coeff_n_m_s2, GRAVITY_M_S2, 1.0 / p.motor_tau_s
-    cos, sin = math.cos, math.sin
+    a, bb, c, dd = u[0] / mc[0], u[1] / mc[0], u[2] / mc[0], u[3] / mc[1]
+    even, odd = 0.5 * (a + dd), 0.5 * (a - dd)  # s2 + s4, s1 + s3
+    w = np.empty(4)
+    w[0], w[1], w[2], w[3] = 0.5 * (odd - c), 0.5 * (even - bb), 0.5 * (odd + c), 0.5 * (even + bb)
+    for i in range(4):
+        w[i] = math.sqrt(min(max(w[i], mc[2]), mc[3]))
+    return w
+
+
+def make_derivatives(p: QuadrotorParams) -> Derivatives:
+    """The model as a pure function ``f(t, x, w_cmd) -> x'`` with the parameters bound."""
+    c = coefficients(p)
 
     def f(t: float, x: Sequence[float], w_cmd: Sequence[float]) -> list[float]:
-        phi, th, psi = x[3], x[4], x[5]
-        vx, vy, vz, dphi, dth, dpsi = x[6], x[7], x[8], x[9], x[10], x[11]
-        w1, w2, w3, w4 = x[12], x[13], x[14], x[15]
-        s1, s2, s3, s4 = w1 * w1, w2 * w2, w3 * w3, w4 * w4
-        u1 = b * (s1 + s2 + s3 + s4)
-        u2 = b * (s4 - s2)
-        u3 = b * (s3 - s1)
-        u4 = d * (-s1 + s2 - s3 + s4)
-        wr = w1 - w2 + w3 - w4
-        cphi, sphi, cth, sth, cpsi, spsi = cos(phi), sin(phi), cos(th), sin(th), cos(psi), sin(psi)
-        thrust = u1 / m
-        return [
-            vx, vy, vz, dphi, dth, dpsi,
-            a9 * vx + (cphi * sth * cpsi + sphi * spsi) * thrust,
-            a10 * vy + (cphi * sth * spsi - sphi * cpsi) * thrust,
-            a11 * vz + cphi * cth * thrust - g,
-            a1 * dth * dpsi + a2 * dphi * dphi + a3 * wr * dth + b1 * u2,
-            a4 * dphi * dpsi + a5 * dth * dth + a6 * wr * dphi + b2 * u3,
-            a7 * dphi * dth + a8 * dpsi * dpsi + b3 * u4,
-            (w_cmd[0] - w1) * inv_tau, (w_cmd[1] - w2) * inv_tau,
-            (w_cmd[2] - w3) * inv_tau, (w_cmd[3] - w4) * inv_tau,
-        ]
+        out: list[float] = derivatives(np.asarray(x, float), np.asarray(w_cmd, float), c).tolist()
+        return out
 
     return f
 
 
 def mix(p: QuadrotorParams, u: Sequence[float]) -> list[float]:
-    """Invert the rotor map: (U1, U2, U3, U4) -> rotor speed commands w1..w4 in rad/s.
-
-    Solves ``U1 = b sum(w^2)``, ``U2 = b (w4^2 - w2^2)``, ``U3 = b (w3^2 - w1^2)``,
-    ``U4 = d (-w1^2 + w2^2 - w3^2 + w4^2)`` for w^2, then clips w^2 to the speed limits.
-    """
-    a = u[0] / p.thrust_coeff_n_s2
-    bb = u[1] / p.thrust_coeff_n_s2
-    c = u[2] / p.thrust_coeff_n_s2
-    dd = u[3] / p.drag_coeff_n_m_s2
-    even, odd = 0.5 * (a + dd), 0.5 * (a - dd)  # s2 + s4, s1 + s3
-    squares = (0.5 * (odd - c), 0.5 * (even - bb), 0.5 * (odd + c), 0.5 * (even + bb))
-    lo, hi = p.rotor_speed_min_rad_s ** 2, p.rotor_speed_max_rad_s ** 2
-    return [math.sqrt(min(max(s, lo), hi)) for s in squares]
+    """:func:`mix_speeds` on plain lists."""
+    w: list[float] = mix_speeds(np.asarray(u, float), mixer_coefficients(p)).tolist()
+    return w
 
 
 class QuadrotorPlant:
@@ -164,8 +213,9 @@ class QuadrotorPlant:
         self.dt_s = dt_s
         self.substeps = substeps
         self.h = dt_s / substeps
-        self._f = make_derivatives(self.params)
-        self._step = INTEGRATORS[self.params.integrator]
+        self.coefficients = coefficients(self.params)
+        self.mixer = mixer_coefficients(self.params)
+        self.method = METHODS[self.params.integrator]
 
     def initial_state(self) -> list[float]:
         i = self.initial
@@ -174,19 +224,18 @@ class QuadrotorPlant:
 
     def advance(self, x: Sequence[float], u: Sequence[float], tick: int, first: int = 0,
                 count: int | None = None) -> list[float]:
-        w_cmd = mix(self.params, u)
-        f, step, h = self._f, self._step, self.h
-        base = tick * self.substeps
-        xs = list(x)
-        for j in range(first, first + (self.substeps - first if count is None else count)):
-            xs = step(f, (base + j) * h, xs, w_cmd, h)
-        return xs
+        n = self.substeps - first if count is None else count
+        w = mix_speeds(np.asarray(u, float), self.mixer)
+        nxt: list[float] = advance_state(np.asarray(x, float), w, self.coefficients, self.h, n,
+                                         self.method).tolist()
+        return nxt
 
     def measure(self, x: Sequence[float], tick: int) -> list[float]:
         return list(x[:12])
 
     def extras_row(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
-        return mix(self.params, u)
+        w: list[float] = mix_speeds(np.asarray(u, float), self.mixer).tolist()
+        return w
 
     def safe_input(self) -> list[float]:
         """Motors off: zero thrust and torques, so the mixer commands every rotor to w_min."""

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from controller_node.pid import PidGains, pid_step
-from controller_node.quadrotor_pid import attitude_references, wrap_angle
+from controller_node.quadrotor_kernels import attitude_references, wrap_angle
 from controller_node.trajectories import Helix, Step, VerticalTakeoffLanding
 from hil_bridge.constants import GRAVITY_M_S2
 

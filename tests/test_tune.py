@@ -11,7 +11,7 @@ import pytest
 from conftest import CONFIGS, hil
 from hil_bridge import config
 from hil_bridge.config import ConfigError
-from hil_bridge.tune import pso, run_cost
+from hil_bridge.tune import DIVERGED_COST, SwarmEvaluator, pso, run_cost
 
 SC = CONFIGS / "quadrotor-sc.toml"
 
@@ -135,10 +135,10 @@ def test_an_interrupted_tuning_keeps_its_best_result(tmp_path: Path, procs: obje
 
     from conftest import wait_for
     cfg_path = tmp_path / "sc.toml"
-    cfg_path.write_text(SC.read_text().replace("duration_s = 20.0", "duration_s = 2.0")
-                        .replace("iterations = 30", "iterations = 1000"))
+    cfg_path.write_text(SC.read_text())
     tuned = tmp_path / "sc-tuned.toml"
-    p = procs.start("tune", str(cfg_path))  # type: ignore[attr-defined]
+    p = procs.start("tune", str(cfg_path), "--set", "tune.iterations=1000",  # type: ignore[attr-defined]
+                    "--set", "tune.duration_s=2.0")
     history = tmp_path / "sc-tuned-history.csv"
     wait_for(lambda: history.exists() and len(history.read_text().splitlines()) >= 3, 120, "two iterations")
     p.send_signal(signal.SIGINT)
@@ -159,3 +159,55 @@ def test_hil_table_over_two_processes(tmp_path: Path) -> None:
     rows = list(csv.DictReader(open(out / "table.csv")))
     assert {row["exit"] for row in rows} == {"0"} and len(rows) == 8
     assert (out / "quadrotor-pid-ideal" / "plant.node.json").exists()  # it did run two nodes
+
+
+SWARM_CASES = {
+    # law config, decision variables, positions; PID's second particle has a 0.15 s motor lag,
+    # which destabilises its attitude loops (see test_e2e): that flight diverges.
+    "pid": ("quadrotor-pid.toml",
+            {"controller.params.x.kp": [1.0, 4.0], "plant.params.motor_tau_s": [0.01, 0.2]},
+            [[2.25, 0.02], [2.0, 0.15], [3.5, 0.03]]),
+    "sc": ("quadrotor-sc.toml",
+           {"controller.params.x.lambda_1_s": [0.3, 5.0], "controller.params.phi.t_s": [0.03, 0.5]},
+           [[1.5, 0.08], [4.0, 0.05], [0.5, 0.3]]),
+    "smc": ("quadrotor-smc.toml",
+            {"controller.params.x.k": [0.0, 1.0], "controller.vehicle.mass_kg": [0.3, 0.7]},
+            [[0.2, 0.486], [0.0, 0.6], [0.8, 0.4]]),
+}
+
+
+def _swarm_config(name: str, duration: float,
+                  extra: list[str] | None = None) -> tuple[config.Config, np.ndarray]:
+    path, variables, xs = SWARM_CASES[name]
+    table = ", ".join(f'"{k}" = {v}' for k, v in variables.items())
+    cfg = config.load(CONFIGS / path, [f"run.duration_s={duration}", "tune.duration_s=0.0",
+                                       f"tune.variables={{{table}}}", "tune.chattering_weight=1.0",
+                                       *(extra or [])])
+    return cfg, np.array(xs)
+
+
+@pytest.mark.parametrize("name", sorted(SWARM_CASES))
+def test_a_swarm_flown_at_once_costs_what_its_runs_cost_one_by_one(name: str) -> None:
+    """The compiled swarm kernel flies each particle as the offline loop does: the same costs,
+    bit for bit, including a particle whose flight diverges."""
+    cfg, xs = _swarm_config(name, 20.0 if name == "pid" else 3.0)
+    batched = SwarmEvaluator(cfg, 2)
+    at_once = batched(xs)
+    one_by_one = SwarmEvaluator(cfg, 1, batched=False)(xs)
+    assert batched.batched_evaluations == len(xs)
+    assert at_once.tolist() == one_by_one.tolist()
+    assert (at_once == DIVERGED_COST).tolist() == [False, name == "pid", False]
+    assert len(set(at_once.tolist())) == 3  # the positions did reach the runs
+
+
+def test_a_swarm_over_a_non_ideal_bench_is_flown_by_the_ordinary_loop() -> None:
+    """Board chains and link impairments are not in the kernel: such a swarm falls back to the
+    offline loop (here in this process) and still costs each particle what run_cost says."""
+    cfg, xs = _swarm_config("sc", 1.0, ["link.down.delay_s=0.002"])
+    evaluator = SwarmEvaluator(cfg, 1)
+    costs = evaluator(xs[:2])
+    assert evaluator.batched_evaluations == 0
+    from hil_bridge.tune import with_values
+    expected = [run_cost(c, c.tune) for c in (with_values(dict(cfg.resolved), list(cfg.tune.variables),
+                                                          list(x), cfg.source) for x in xs[:2])]
+    assert costs.tolist() == expected
