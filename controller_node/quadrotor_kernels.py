@@ -22,6 +22,10 @@ import numpy as np
 from hil_bridge.compiled import kernel
 from hil_bridge.constants import GRAVITY_M_S2
 
+WARM_UP = """Each class that calls a kernel calls it once when it is built: the first call loads the
+machine code from the cache (or compiles it), which takes up to a second. Done in the first tick
+instead, that second would be lost from a real-time run's first ticks."""
+
 PID, SC, SMC = 0, 1, 2
 LOOPS = ("x", "y", "z", "phi", "theta", "psi")
 

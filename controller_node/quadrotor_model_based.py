@@ -104,6 +104,7 @@ class _Cascade:
         self.gains = np.array([self.gain_row(getattr(parts["params"], n)) for n in LOOPS])
         self.nominal = nominal_array(v)
         self._integrals = np.zeros(6)  # unused: these laws hold no state
+        self.step((), [0.0] * 12, self.reference(0.0), 0.0)  # load the kernels now (see WARM_UP)
 
     law_kind: ClassVar[int]
 

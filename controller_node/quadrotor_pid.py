@@ -81,6 +81,7 @@ class QuadrotorPidCascade:
                                for n in LOOPS])
         self.model = np.zeros(12)  # PID cancels no model terms
         self.nominal = nominal_array(self.vehicle)
+        self.step(self.initial_state(), [0.0] * 12, self.reference(0.0), 0.0)  # load the kernels: WARM_UP
 
     def initial_state(self) -> tuple[float, ...]:
         return (0.0,) * 6  # the six integrals
