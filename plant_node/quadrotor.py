@@ -216,7 +216,8 @@ class QuadrotorPlant:
         self.coefficients = coefficients(self.params)
         self.mixer = mixer_coefficients(self.params)
         self.method = METHODS[self.params.integrator]
-        self.advance(self.initial_state(), self.safe_input(), 0)  # load the kernels now (see quadrotor_kernels.WARM_UP)
+        # Load the compiled kernels now, not in the first tick (see quadrotor_kernels.WARM_UP).
+        self.advance(self.initial_state(), self.safe_input(), 0)
 
     def initial_state(self) -> list[float]:
         i = self.initial
