@@ -68,6 +68,9 @@ class LinkSection:
     connect_timeout_s: float = field(default=15.0, metadata={"min_exclusive": 0.0})
     """How long to wait for the peer at start-up (the other machine may start later)."""
     heartbeat_s: float = field(default=0.2, metadata={"min_exclusive": 0.0})
+    signing_key_file: str = ""
+    """``mavlink`` only: sign the link with MAVLink 2 signing, the secret read from this file
+    (64 hex digits; both ends need the same key). Empty: unsigned, as PX4's simulator link is."""
     up: ImpairmentSpec = ImpairmentSpec()
     """Impairments of the plant -> controller direction (measurements)."""
     down: ImpairmentSpec = ImpairmentSpec()
@@ -152,8 +155,9 @@ class ControllerSection(NodeSection):
 
 
 # Keys that belong to one node's machine and may differ between the two ends of a link.
-LOCAL_KEYS = frozenset({"board.warn_channels", "link.endpoint", "plant.cpu", "plant.rt_priority",
-                        "controller.cpu", "controller.rt_priority", "run.out_dir", "run.placement"})
+LOCAL_KEYS = frozenset({"board.warn_channels", "link.endpoint", "link.signing_key_file", "plant.cpu",
+                        "plant.rt_priority", "controller.cpu", "controller.rt_priority", "run.out_dir",
+                        "run.placement"})
 
 
 @dataclass(frozen=True)
@@ -370,6 +374,23 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         problem = getattr(link, direction).check()
         if problem:
             raise ConfigError(src, f"link.{direction}", f"expected a possible loss model: {problem}")
+    if link.transport == "mavlink" and link.endpoint != "auto":
+        from hil_bridge.link import EndpointError
+        from hil_bridge.mavlink_links import GRAMMAR, parse_address
+        try:
+            parse_address(link.endpoint)
+        except EndpointError:
+            raise ConfigError(src, "link.endpoint",
+                              f"expected auto, {GRAMMAR}; got {link.endpoint!r}") from None
+    if link.signing_key_file:
+        if link.transport != "mavlink":
+            raise ConfigError(src, "link.signing_key_file", "expected no key: signing is for transport = "
+                              f"\"mavlink\" (this link is {link.transport!r})")
+        from hil_bridge.mavlink import load_signing_key
+        try:
+            load_signing_key(link.signing_key_file)
+        except (OSError, ValueError) as exc:
+            raise ConfigError(src, "link.signing_key_file", f"expected a readable key file: {exc}") from None
     board = build(BoardSection, _section(raw, "board", src), "board", src)
     try:
         profile = load_profile(board.profile)

@@ -19,6 +19,7 @@ from hil_bridge.clock import PlacementError, check_cpu
 from hil_bridge.config import Config
 from hil_bridge.exits import Exit
 from hil_bridge.link import EndpointError, ensure_endpoint_free
+from hil_bridge.mavlink_links import peer_endpoint
 from hil_bridge.records import EventLog
 from hil_bridge.summary import format_summary, summarize
 
@@ -93,6 +94,8 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     cpus = placement(cfg)
     try:
         ensure_endpoint_free(endpoint)
+        if cfg.link.transport == "mavlink":
+            peer_endpoint(endpoint)  # refuses a serial port here, before anything starts
     except EndpointError as exc:
         print(f"hil run: {exc}; nothing was started", file=sys.stderr)
         return int(Exit.ENDPOINT)
@@ -122,8 +125,11 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
         for role in ("plant", "controller"):
             if interrupted:
                 break
+            mine = endpoint
+            if role == "controller" and cfg.link.transport == "mavlink":
+                mine = peer_endpoint(endpoint)  # the other end of a UDP pair
             cmd = [sys.executable, "-m", "hil_bridge.cli", role, str(config_path), "--out", str(run_dir),
-                   "--endpoint", endpoint, "--cpu", str(cpus[role]), "--quiet"]
+                   "--endpoint", mine, "--cpu", str(cpus[role]), "--quiet"]
             with open(run_dir / f"{role}.log", "wb") as log:
                 procs[role] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                                stdin=subprocess.DEVNULL, start_new_session=True)

@@ -11,8 +11,10 @@ and dropped, never raised.
 from __future__ import annotations
 
 import math
+import time
 from collections import Counter
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -29,16 +31,36 @@ ALL_SENSOR_BITS = ACCEL_BITS | GYRO_BITS | MAG_BITS | BARO_BITS
 ARMED_BIT = 128
 """HIL_ACTUATOR_CONTROLS.mode: set when armed (seen: 1 disarmed, 129 armed)."""
 LOCKSTEP_FLAG = 1
+SIGNING_EPOCH = 1420070400
+"""MAVLink 2 signing timestamps count 10 us units from 2015-01-01 00:00 UTC."""
+
+
+def load_signing_key(path: str) -> bytes:
+    """The 32-byte secret in a key file: 64 hex digits (surrounding white space ignored)."""
+    text = Path(path).expanduser().read_text().strip()
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        raise ValueError(f"{path} must hold 64 hex digits (a 32-byte key), e.g. from "
+                         "`python -c 'import secrets; print(secrets.token_hex(32))'`")
+    return key
 
 
 class MavlinkCodec:
     """Packs our messages and parses the peer's, for one (system, component) identity."""
 
-    def __init__(self, system_id: int = 1, component_id: int = 1, peer_system_id: int | None = None) -> None:
+    def __init__(self, system_id: int = 1, component_id: int = 1, peer_system_id: int | None = None,
+                 signing_key: bytes | None = None) -> None:
         self.mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True  # resynchronise on garbage instead of raising
         self.peer_system_id = peer_system_id
         self.counters: Counter[str] = Counter()
+        if signing_key is not None:  # sign everything sent; accept only messages signed with this key
+            s = self.mav.signing
+            s.secret_key, s.sign_outgoing, s.allow_unsigned_callback, s.link_id = signing_key, True, None, 0
+            s.timestamp = int((max(time.time(), SIGNING_EPOCH) - SIGNING_EPOCH) * 100_000)  # 10 us units
 
     # -- sending -----------------------------------------------------------------------------
     def hil_sensor(self, time_usec: int, accel_frd: Sequence[float], gyro_frd: Sequence[float],
@@ -86,7 +108,7 @@ class MavlinkCodec:
         out = []
         for m in msgs:
             if m.get_type() == "BAD_DATA":
-                self.counters["bad_crc_or_garbage"] += 1
+                self.counters["bad_signature" if "signature" in str(m.reason) else "bad_crc_or_garbage"] += 1
             elif self.peer_system_id is not None and m.get_srcSystem() != self.peer_system_id:
                 self.counters["foreign"] += 1
             else:

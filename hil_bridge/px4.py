@@ -1,7 +1,8 @@
 """PX4's simulator interface over MAVLink: the plant node serves it; our controller can play the
 autopilot's side, so the path PX4 takes is flown end to end without PX4.
 
-The plant listens on TCP (PX4 connects as the client, to port 4560 + instance). Each step it
+The plant listens on TCP (PX4 connects as the client, to port 4560 + instance), or serves the
+link over UDP or a serial port (HITL; see :mod:`hil_bridge.mavlink_links`). Each step it
 sends HIL_STATE_QUATERNION, HIL_GPS (at ``gps_rate_hz``) and HIL_SENSOR, the trigger. Until the
 first HIL_ACTUATOR_CONTROLS it free-runs, paced at real time. From then on it is in lockstep:
 it waits for the answer whose ``time_usec`` equals the step's, then advances one step. Every
@@ -12,7 +13,6 @@ timestamp, then the message), which ``mavlogdump.py`` reads.
 from __future__ import annotations
 
 import math
-import socket
 import struct
 import time
 from collections.abc import Sequence
@@ -33,7 +33,8 @@ from hil_bridge.frames import (
     rotation_from_quaternion,
 )
 from hil_bridge.link import EndpointError, Interrupted, PeerLost
-from hil_bridge.mavlink import MavlinkCodec, px4_motor_order
+from hil_bridge.mavlink import MavlinkCodec, load_signing_key, px4_motor_order
+from hil_bridge.mavlink_links import ByteLink, open_link, parse_address
 from hil_bridge.records import EventLog, Recorder
 from hil_bridge.runtime import (
     CONTROLLER_TIMING,
@@ -51,13 +52,8 @@ SIM_COMPONENT = 51
 AUTOPILOT_SYSTEM = 1
 
 
-def tcp_address(endpoint: str) -> tuple[str, int]:
-    """``tcp:HOST:PORT`` or ``tcpin:HOST:PORT`` (pymavlink's grammar) -> (host, port)."""
-    kind, _, rest = endpoint.partition(":")
-    host, _, port = rest.rpartition(":")
-    if kind not in ("tcp", "tcpin") or not port.isdigit():
-        raise EndpointError(f"endpoint {endpoint}: expected tcp:HOST:PORT (PX4 uses tcp:127.0.0.1:4560)")
-    return host or "0.0.0.0", int(port)
+def signing_key(cfg: Config) -> bytes | None:
+    return load_signing_key(cfg.link.signing_key_file) if cfg.link.signing_key_file else None
 
 
 class Tlog:
@@ -72,19 +68,14 @@ class Tlog:
 
 
 class MavStream:
-    """One TCP connection carrying MAVLink, every message logged."""
+    """One MAVLink link (TCP, UDP or serial), every message both ways logged."""
 
-    def __init__(self, sock: socket.socket, codec: MavlinkCodec, tlog: Tlog, stop: StopFlag,
-                 peer: str) -> None:
-        self.sock, self.codec, self.tlog, self.stop, self.peer = sock, codec, tlog, stop, peer
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    def __init__(self, link: ByteLink, codec: MavlinkCodec, tlog: Tlog, stop: StopFlag, peer: str) -> None:
+        self.link, self.codec, self.tlog, self.stop, self.peer = link, codec, tlog, stop, peer
         self.pending: list[Any] = []
 
     def send(self, *messages: bytes) -> None:
-        try:
-            self.sock.sendall(b"".join(messages))
-        except OSError as exc:
-            raise PeerLost(f"the {self.peer} closed the connection ({exc.strerror})") from None
+        self.link.send(b"".join(messages))
         for m in messages:
             self.tlog.write(m)
 
@@ -96,13 +87,9 @@ class MavStream:
             remaining = (deadline_ns - time.monotonic_ns()) / NS_PER_S
             if remaining <= 0:
                 return None
-            self.sock.settimeout(min(remaining, 0.2))
-            try:
-                data = self.sock.recv(65536)
-            except TimeoutError:
+            data = self.link.recv(min(remaining, 0.2))
+            if data is None:
                 continue
-            except OSError as exc:
-                raise PeerLost(f"the {self.peer} closed the connection ({exc.strerror})") from None
             if not data:
                 raise PeerLost(f"the {self.peer} closed the connection")
             for m in self.codec.parse(data):
@@ -149,33 +136,10 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
     state: dict[str, Any] = {"x": model.initial_state(), "tick": 0}
 
     def loop(out: Outcome, stop: StopFlag, tlog: Tlog, events: EventLog) -> None:
-        host, port = tcp_address(endpoint)
-        server = socket.socket()
-        server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            server.bind((host, port))
-        except OSError as exc:
-            raise EndpointError(f"cannot listen on {endpoint}: {exc.strerror}") from None
-        server.listen(1)
-        give_up = time.monotonic() + cfg.link.connect_timeout_s
-        conn = None
-        try:
-            while conn is None:
-                if stop.set:
-                    raise Interrupted("interrupted before the autopilot connected")
-                if time.monotonic() > give_up:
-                    raise PeerLost(f"no autopilot connected to {endpoint} within "
-                                   f"{cfg.link.connect_timeout_s:g} s")
-                server.settimeout(0.2)
-                try:
-                    conn, _ = server.accept()
-                except TimeoutError:
-                    continue
-        finally:
-            server.close()
+        conn = open_link(endpoint, "simulator", cfg.link.connect_timeout_s, stop)
         events.emit("connected", peer="autopilot")
-        stream = MavStream(conn, MavlinkCodec(1, SIM_COMPONENT, peer_system_id=AUTOPILOT_SYSTEM), tlog, stop,
-                           "autopilot")
+        stream = MavStream(conn, MavlinkCodec(1, SIM_COMPONENT, peer_system_id=AUTOPILOT_SYSTEM,
+                                              signing_key=signing_key(cfg)), tlog, stop, "autopilot")
         x, u = state["x"], model.safe_input()
         codec = stream.codec
         lockstep = False
@@ -282,29 +246,27 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
     rate = cfg.run.control_rate_hz
 
     def loop(out: Outcome, stop: StopFlag, tlog: Tlog, events: EventLog) -> None:
-        host, port = tcp_address(endpoint)
-        give_up = time.monotonic() + cfg.link.connect_timeout_s
-        while True:  # PX4 retries its connection too
-            try:
-                target = (host if host != "0.0.0.0" else "127.0.0.1", port)
-                sock = socket.create_connection(target, timeout=1.0)
-                break
-            except OSError:
-                if stop.set:
-                    raise Interrupted("interrupted before the simulator answered") from None
-                if time.monotonic() > give_up:
-                    raise PeerLost(f"no simulator listening on {endpoint} within "
-                                   f"{cfg.link.connect_timeout_s:g} s") from None
-                time.sleep(0.05)
-        stream = MavStream(sock, MavlinkCodec(AUTOPILOT_SYSTEM, 1, peer_system_id=1), tlog, stop, "simulator")
-        stream.send(stream.codec.heartbeat())  # once, as PX4 does
+        link = open_link(endpoint, "autopilot", cfg.link.connect_timeout_s, stop)
+        codec = MavlinkCodec(AUTOPILOT_SYSTEM, 1, peer_system_id=1, signing_key=signing_key(cfg))
+        stream = MavStream(link, codec, tlog, stop, "simulator")
+        stream.send(stream.codec.heartbeat())  # once over TCP, as PX4 does
+        # A datagram sent before the simulator's UDP socket or serial port is open is lost, and a
+        # simulator on udpin learns its peer from the first one: repeat the heartbeat every 0.2 s
+        # until the simulator speaks.
+        hello = parse_address(endpoint).kind != "tcp"
         latest = None
         t0 = time.perf_counter()
         try:
             while out.ticks < cfg.run.ticks:
-                m = stream.next(time.monotonic_ns() + int(cfg.link.timeout_s * NS_PER_S))
+                deadline = time.monotonic_ns() + int(cfg.link.timeout_s * NS_PER_S)
+                m = None
+                while m is None and time.monotonic_ns() < deadline:
+                    m = stream.next(min(deadline, time.monotonic_ns() + 200_000_000) if hello else deadline)
+                    if m is None and hello:
+                        stream.send(stream.codec.heartbeat())
                 if m is None:
                     raise PeerLost(f"no HIL_SENSOR within {cfg.link.timeout_s:g} s")
+                hello = False
                 kind = m.get_type()
                 if kind == "HIL_STATE_QUATERNION":
                     latest = m
@@ -320,7 +282,7 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
         finally:
             out.wall_s = time.perf_counter() - t0
             out.frames = dict(stream.codec.counters)
-            sock.close()
+            link.close()
 
     def on_fault(reason: str) -> None:
         pass
