@@ -42,6 +42,7 @@ from typing import Any, ClassVar
 import numpy as np
 import scipy.linalg
 
+from hil_bridge.compiled import kernel
 from hil_bridge.config import ConfigError
 from hil_bridge.interfaces import ConfigTypes
 from hil_bridge.signals import SignalTable
@@ -107,6 +108,35 @@ class SapfInitial:
     """Vc at t = 0. The default is the source peak: the DC link pre-charged through the bridge's
     freewheeling diodes, as it is before the gates are enabled."""
     load_capacitor_v: float = field(default=0.0, metadata={"min": 0.0})
+
+
+@kernel
+def propagate(z: np.ndarray, p0: np.ndarray, g0: np.ndarray, p1: np.ndarray, g1: np.ndarray, frac: float,
+              n: int) -> tuple[np.ndarray, int, int]:
+    """Up to ``n`` sub-steps of one topology from ``z``, stopping after the first sub-step at which
+    a guard fires. ``p*[j]`` are the propagators over j + 1 sub-steps and ``g*[j]`` the guards
+    after them, at the two duty grid points around the command (``frac`` between them). Returns
+    (the state, the sub-steps taken, the index of the first guard that fired or -1)."""
+    size, guards = z.shape[0], g0.shape[1]
+    end, fired = n - 1, -1
+    for j in range(n):
+        for k in range(guards):
+            s = 0.0
+            for m in range(size):
+                s += (g0[j, k, m] + frac * (g1[j, k, m] - g0[j, k, m])) * z[m]
+            if s > 0.0:
+                fired = k
+                break
+        if fired >= 0:
+            end = j
+            break
+    out = np.zeros(size)
+    for r in range(size):
+        s = 0.0
+        for m in range(size):
+            s += (p0[end, r, m] + frac * (p1[end, r, m] - p0[end, r, m])) * z[m]
+        out[r] = s
+    return out, end + 1, fired
 
 
 class Propagators:
@@ -176,6 +206,7 @@ class SapfPlant:
         self.size = 5 + 2 * len(self.components)
         self.props = Propagators(self._matrices, substeps, self.h)
         self._memo: tuple[float, list[float], tuple[float, float, float]] | None = None
+        self._pcc_rows: dict[tuple[int, int], tuple[list[float], list[float]]] = {}
 
     # -- the circuit as linear algebra --------------------------------------------------------
 
@@ -285,27 +316,17 @@ class SapfPlant:
         frac = pos - lo
         done = 0
         while done < n_left:
-            n = n_left - done
-            p, gp = self._stack(bridge, mode, lo, frac, load, n)
-            values = gp @ z
-            if values.max() <= 0.0:  # no event in the stretch: one product to its end
-                z = p[n - 1] @ z
+            if mode != ACTIVE or frac == 0.0:
+                p0, g0 = p1, g1 = self.props.powers((bridge, mode, lo if mode == ACTIVE else 0, load))
+            else:
+                p0, g0 = self.props.powers((bridge, mode, lo, load))
+                p1, g1 = self.props.powers((bridge, mode, lo + 1, load))
+            z, steps, guard = propagate(z, p0, g0, p1, g1, frac if mode == ACTIVE else 0.0, n_left - done)
+            if guard < 0:  # no event in the stretch
                 break
-            j = int(np.argmax(values.max(axis=1) > 0.0))
-            guards = gp[j] @ z
-            z = p[j] @ z
-            done += j + 1
-            bridge, mode = self._switch(bridge, mode, int(np.argmax(guards > 0.0)), z)
+            done += steps
+            bridge, mode = self._switch(bridge, mode, guard, z)
         return [*z[:5].tolist(), float(bridge), float(mode), duty if enabled else 0.0, switchings]
-
-    def _stack(self, bridge: int, mode: int, lo: int, frac: float, load: int,
-               n: int) -> tuple[np.ndarray, np.ndarray]:
-        if mode != ACTIVE or frac == 0.0:
-            p, gp = self.props.powers((bridge, mode, lo if mode == ACTIVE else 0, load))
-            return p[:n], gp[:n]
-        p0, g0 = self.props.powers((bridge, mode, lo, load))
-        p1, g1 = self.props.powers((bridge, mode, lo + 1, load))
-        return p0[:n] + frac * (p1[:n] - p0[:n]), g0[:n] + frac * (g1[:n] - g0[:n])
 
     def _switch(self, bridge: int, mode: int, guard: int, z: np.ndarray) -> tuple[int, int]:
         """The topology after guard ``guard`` fired, with ``z`` projected onto its constraints."""
@@ -341,8 +362,14 @@ class SapfPlant:
     def _observe_now(self, x: Sequence[float], t: float) -> tuple[float, float, float]:
         bridge, mode = int(x[5]), int(x[6])
         w = x[7] if mode == ACTIVE else self._w(mode, 0)
-        z = np.array([*x[:5], *self._source_state(t)])
-        v_pcc = float(self._pcc_row(bridge, mode, w) @ z)
+        key = (bridge, mode)
+        rows = self._pcc_rows.get(key)
+        if rows is None:  # v_pcc = base . z + w * (coefficient of w Vc) . z, per topology
+            base = self._pcc_row(bridge, mode, 0.0)
+            rows = self._pcc_rows[key] = (base.tolist(), (self._pcc_row(bridge, mode, 1.0) - base).tolist())
+        base_row, w_row = rows
+        z = [*x[:5], *self._source_state(t)]
+        v_pcc = sum(b * zi for b, zi in zip(base_row, z)) + w * sum(c * zi for c, zi in zip(w_row, z))
         i_l = {OFF: 0.0, POS_: x[ILL], NEG: -x[ILL]}.get(bridge, x[IS] - x[IC])
         return self.v_source(t), v_pcc, i_l
 
