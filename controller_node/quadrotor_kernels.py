@@ -22,10 +22,6 @@ import numpy as np
 from hil_bridge.compiled import kernel
 from hil_bridge.constants import GRAVITY_M_S2
 
-WARM_UP = """Each class that calls a kernel calls it once when it is built: the first call loads the
-machine code from the cache (or compiles it), which takes up to a second. Done in the first tick
-instead, that second would be lost from a real-time run's first ticks."""
-
 PID, SC, SMC = 0, 1, 2
 LOOPS = ("x", "y", "z", "phi", "theta", "psi")
 
@@ -81,6 +77,11 @@ def smc_u(lam: float, k1: float, k: float, boundary: float, e: float, e_dot: flo
 
 
 @kernel
+def _pid(g: np.ndarray, integral: float, e: float, e_dot: float, dt: float) -> tuple[float, float]:
+    return pid_term(g[0], g[1], g[2], g[3], integral, e, e_dot, dt)
+
+
+@kernel
 def _loop(kind: int, g: np.ndarray, e: float, e_dot: float, xd_ddot: float, f: float, beta: float) -> float:
     if kind == SC:
         return sc_u(g[0], g[1], e, e_dot, xd_ddot, f, beta)
@@ -96,20 +97,14 @@ def cascade_step(kind: int, gains: np.ndarray, model: np.ndarray, nominal: np.nd
     vx, vy, vz, dphi, dth, dpsi = y[6], y[7], y[8], y[9], y[10], y[11]
     u = np.empty(4)
     if kind == PID:
-        g = gains
-        integrals[0], ax = pid_term(g[0, 0], g[0, 1], g[0, 2], g[0, 3], integrals[0], ref[0] - y[0],
-                                    ref[4] - vx, dt)
-        integrals[1], ay = pid_term(g[1, 0], g[1, 1], g[1, 2], g[1, 3], integrals[1], ref[1] - y[1],
-                                    ref[5] - vy, dt)
-        integrals[2], az = pid_term(g[2, 0], g[2, 1], g[2, 2], g[2, 3], integrals[2], ref[2] - y[2],
-                                    ref[6] - vz, dt)
-        u1, phi_d, th_d = attitude_references(m, ax + ref[8], ay + ref[9], az + ref[10], ref[3], max_tilt)
-        integrals[3], a_phi = pid_term(g[3, 0], g[3, 1], g[3, 2], g[3, 3], integrals[3], phi_d - y[3],
-                                       -dphi, dt)
-        integrals[4], a_th = pid_term(g[4, 0], g[4, 1], g[4, 2], g[4, 3], integrals[4], th_d - y[4],
-                                      -dth, dt)
-        integrals[5], a_psi = pid_term(g[5, 0], g[5, 1], g[5, 2], g[5, 3], integrals[5],
-                                       wrap_angle(ref[3] - y[5]), ref[7] - dpsi, dt)
+        acc = np.empty(3)
+        for i in range(3):  # x, y, z: the reference's acceleration fed forward
+            integrals[i], a = _pid(gains[i], integrals[i], ref[i] - y[i], ref[4 + i] - y[6 + i], dt)
+            acc[i] = a + ref[8 + i]
+        u1, phi_d, th_d = attitude_references(m, acc[0], acc[1], acc[2], ref[3], max_tilt)
+        integrals[3], a_phi = _pid(gains[3], integrals[3], phi_d - y[3], -dphi, dt)
+        integrals[4], a_th = _pid(gains[4], integrals[4], th_d - y[4], -dth, dt)
+        integrals[5], a_psi = _pid(gains[5], integrals[5], wrap_angle(ref[3] - y[5]), ref[7] - dpsi, dt)
         u[0] = min(u1, max_thrust)
         u[1] = a_phi * ix / arm
         u[2] = a_th * iy / arm

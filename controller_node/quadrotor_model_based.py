@@ -24,7 +24,13 @@ from typing import Any, ClassVar
 import numpy as np
 
 from controller_node.quadrotor_kernels import LOOPS, SC, SMC, cascade_step, sc_u, smc_u
-from controller_node.quadrotor_pid import QUAD_COMMAND, QUAD_MEASUREMENT, QuadrotorNominal, nominal_array
+from controller_node.quadrotor_pid import (
+    QUAD_COMMAND,
+    QUAD_MEASUREMENT,
+    QuadrotorNominal,
+    fly_cascades,
+    nominal_array,
+)
 from controller_node.trajectories import POSE_REFERENCE, POSE_TRAJECTORIES
 from hil_bridge.interfaces import ConfigTypes
 from hil_bridge.signals import SignalTable
@@ -104,7 +110,7 @@ class _Cascade:
         self.gains = np.array([self.gain_row(getattr(parts["params"], n)) for n in LOOPS])
         self.nominal = nominal_array(v)
         self._integrals = np.zeros(6)  # unused: these laws hold no state
-        self.step((), [0.0] * 12, self.reference(0.0), 0.0)  # load the kernels now (see WARM_UP)
+        self.step((), [0.0] * 12, self.reference(0.0), 0.0)  # warm-up (hil_bridge.compiled)
 
     law_kind: ClassVar[int]
 
@@ -125,10 +131,7 @@ class _Cascade:
                          np.asarray(y, float), np.asarray(ref, float), self.dt)
         return state, u.tolist()
 
-    @classmethod
-    def simulate_swarm(cls, cfgs: Sequence[Any]) -> Any:
-        from controller_node.quadrotor_swarm import simulate_swarm
-        return simulate_swarm(cfgs)
+    simulate_swarm = classmethod(lambda cls, cfgs: fly_cascades(cfgs))
 
 
 @dataclass(frozen=True)

@@ -77,11 +77,11 @@ class QuadrotorPidCascade:
         self.vehicle: QuadrotorNominal = parts["vehicle"]
         self.trajectory = parts["trajectory"]
         self.dt = dt_s
-        self.gains = np.array([[(loop := getattr(g, n)).kp, loop.ki, loop.kd, loop.integral_limit]
-                               for n in LOOPS])
+        loops: list[PidGains] = [getattr(g, n) for n in LOOPS]
+        self.gains = np.array([[p.kp, p.ki, p.kd, p.integral_limit] for p in loops])
         self.model = np.zeros(12)  # PID cancels no model terms
         self.nominal = nominal_array(self.vehicle)
-        self.step(self.initial_state(), [0.0] * 12, self.reference(0.0), 0.0)  # load the kernels: WARM_UP
+        self.step(self.initial_state(), [0.0] * 12, self.reference(0.0), 0.0)  # warm-up (hil_bridge.compiled)
 
     def initial_state(self) -> tuple[float, ...]:
         return (0.0,) * 6  # the six integrals
@@ -97,10 +97,14 @@ class QuadrotorPidCascade:
                          np.asarray(ref, float), self.dt)
         return tuple(integrals.tolist()), u.tolist()
 
-    @classmethod
-    def simulate_swarm(cls, cfgs: Sequence[Any]) -> Any:
-        from controller_node.quadrotor_swarm import simulate_swarm
-        return simulate_swarm(cfgs)
+    simulate_swarm = classmethod(lambda cls, cfgs: fly_cascades(cfgs))
+
+
+def fly_cascades(cfgs: Sequence[Any]) -> Any:
+    """The tuner's batched evaluation for the quadrotor cascades (:mod:`controller_node.quadrotor_swarm`,
+    imported only when a tuner asks for it)."""
+    from controller_node.quadrotor_swarm import simulate_swarm
+    return simulate_swarm(cfgs)
 
 
 def nominal_array(v: QuadrotorNominal) -> np.ndarray:

@@ -4,7 +4,9 @@ A kernel is plain Python over floats and float64 arrays (``math``, loops, no obj
 compiled function serves a node's tick (called from Python once per tick) and the tuner's swarm
 kernel (called from compiled code, one particle per thread), so a model or a law is written once.
 The first call compiles it (about a second) and caches the machine code in ``__pycache__``; later
-processes load it from there.
+processes load it from there, which still takes a fraction of a second. A class that calls a
+kernel in its tick therefore calls it once when it is built (a *warm-up*): done in the first tick
+instead, that time would be lost from a real-time run's first ticks.
 """
 
 from __future__ import annotations

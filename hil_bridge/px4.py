@@ -258,14 +258,15 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
         t0 = time.perf_counter()
         try:
             while out.ticks < cfg.run.ticks:
-                deadline = time.monotonic_ns() + int(cfg.link.timeout_s * NS_PER_S)
+                wait_s = cfg.link.connect_timeout_s if hello else cfg.link.timeout_s  # the first: start-up
+                deadline = time.monotonic_ns() + int(wait_s * NS_PER_S)
                 m = None
                 while m is None and time.monotonic_ns() < deadline:
                     m = stream.next(min(deadline, time.monotonic_ns() + 200_000_000) if hello else deadline)
                     if m is None and hello:
                         stream.send(stream.codec.heartbeat())
                 if m is None:
-                    raise PeerLost(f"no HIL_SENSOR within {cfg.link.timeout_s:g} s")
+                    raise PeerLost(f"no HIL_SENSOR within {wait_s:g} s")
                 hello = False
                 kind = m.get_type()
                 if kind == "HIL_STATE_QUATERNION":

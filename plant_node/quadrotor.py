@@ -216,7 +216,7 @@ class QuadrotorPlant:
         self.coefficients = coefficients(self.params)
         self.mixer = mixer_coefficients(self.params)
         self.method = METHODS[self.params.integrator]
-        # Load the compiled kernels now, not in the first tick (see quadrotor_kernels.WARM_UP).
+        # Load the compiled kernels now, not in the first tick (hil_bridge.compiled: warm-up).
         self.advance(self.initial_state(), self.safe_input(), 0)
 
     def initial_state(self) -> list[float]:
