@@ -7,6 +7,7 @@ the cores: configure -> handshake -> loop(receive, step, send, record) -> termin
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import signal
@@ -244,6 +245,11 @@ def start_node(role: str, cfg: Config, out_dir: Path, cpu: int) -> tuple[EventLo
     except PlacementError as exc:
         out.code, out.reason = int(Exit.CONFIG), str(exc)
         events.emit("refused", reason=out.reason)
+    # Everything start-up built (modules, numba's and numpy's tables, the cores) is moved out of
+    # the collector's reach: a full collection of it took about 20 ms here, several lost ticks
+    # in a real-time run; the loop's own short-lived objects are still collected.
+    gc.collect()
+    gc.freeze()
     return events, out, stop
 
 
