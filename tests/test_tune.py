@@ -125,7 +125,11 @@ def test_hil_table_compares_laws_offline_and_over_the_bench(tmp_path: Path) -> N
     assert chat[("quadrotor-smc", "ideal")] > 10 * chat[("quadrotor-sc", "ideal")]
     # The bench's quantisation noise shows in every law's commands.
     assert all(chat[(c, "bench")] > chat[(c, "ideal")] for c in ("quadrotor-pid", "quadrotor-sc"))
-    assert (out / "table.md").read_text().startswith("| config | setting | axis |")
+    md = (out / "table.md").read_text()
+    assert md.startswith("| config | setting | axis |") and "rise_time_s" not in md  # empty on a helix
+    ranks = [line for line in r.stdout.splitlines() if "lowest ITAE" in line]
+    assert len(ranks) == 2 and ranks[0].startswith("ideal: lowest ITAE x quadrotor-")
+    assert "least chattering quadrotor-" in ranks[1]
     assert (out / "errors-overlay.png").stat().st_size > 10_000
 
 
