@@ -17,23 +17,16 @@ attitude loops (phi, theta, psi) give U2, U3, U4. The controller uses its own no
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
 
-from controller_node.quadrotor_kernels import LOOPS, SC, SMC, cascade_step, sc_u, smc_u
-from controller_node.quadrotor_pid import (
-    QUAD_COMMAND,
-    QUAD_MEASUREMENT,
-    QuadrotorNominal,
-    fly_cascades,
-    nominal_array,
-)
-from controller_node.trajectories import POSE_REFERENCE, POSE_TRAJECTORIES
+from controller_node.quadrotor_kernels import LOOPS, SC, SMC, sc_u, smc_u
+from controller_node.quadrotor_pid import QuadrotorCascade, QuadrotorNominal, nominal_array
+from controller_node.trajectories import POSE_TRAJECTORIES
 from hil_bridge.interfaces import ConfigTypes
-from hil_bridge.signals import SignalTable
 
 POS = {"min_exclusive": 0.0}
 
@@ -81,12 +74,8 @@ class AeroNominal:
     trans_drag_z_n_s_m: float = 6.3540e-4
 
 
-class _Cascade:
-    """The shared structure; subclasses choose the per-loop law."""
-
-    inputs: ClassVar[SignalTable] = QUAD_MEASUREMENT
-    outputs: ClassVar[SignalTable] = QUAD_COMMAND
-    references: ClassVar[SignalTable] = POSE_REFERENCE
+class _Cascade(QuadrotorCascade):
+    """The model-based cascades; subclasses choose the per-loop law."""
 
     @classmethod
     def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
@@ -109,29 +98,11 @@ class _Cascade:
             v.arm_length_m / ix, v.arm_length_m / iy, 1.0 / iz])  # b1, b2, b3
         self.gains = np.array([self.gain_row(getattr(parts["params"], n)) for n in LOOPS])
         self.nominal = nominal_array(v)
-        self._integrals = np.zeros(6)  # unused: these laws hold no state
-        self.step((), [0.0] * 12, self.reference(0.0), 0.0)  # warm-up (hil_bridge.compiled)
-
-    law_kind: ClassVar[int]
+        self._warm_up()
 
     @staticmethod
     def gain_row(loop: Any) -> list[float]:
         raise NotImplementedError
-
-    def initial_state(self) -> tuple[()]:
-        return ()
-
-    def reference(self, t: float) -> list[float]:
-        ref: list[float] = self.trajectory.reference(t)
-        return ref
-
-    def step(self, state: tuple[()], y: Sequence[float], ref: Sequence[float],
-             t: float) -> tuple[tuple[()], list[float]]:
-        u = cascade_step(self.law_kind, self.gains, self.model, self.nominal, self._integrals,
-                         np.asarray(y, float), np.asarray(ref, float), self.dt)
-        return state, u.tolist()
-
-    simulate_swarm = classmethod(lambda cls, cfgs: fly_cascades(cfgs))
 
 
 @dataclass(frozen=True)

@@ -61,11 +61,44 @@ class PidCascadeParams:
     psi: PidGains = PidGains(kp=36.0, ki=0.0, kd=12.0)
 
 
-class QuadrotorPidCascade:
+class QuadrotorCascade:
+    """What the PID, SC and SMC cascades share: their signals, the trajectory, and one compiled
+    step (:func:`controller_node.quadrotor_kernels.cascade_step`). A subclass sets ``gains``,
+    ``model``, ``nominal``, ``trajectory`` and ``dt``, then calls ``_warm_up``."""
+
     inputs: ClassVar[SignalTable] = QUAD_MEASUREMENT
     outputs: ClassVar[SignalTable] = QUAD_COMMAND
     references: ClassVar[SignalTable] = POSE_REFERENCE
+    law_kind: ClassVar[int]
+    gains: np.ndarray
+    model: np.ndarray
+    nominal: np.ndarray
+    trajectory: Any
+    dt: float
 
+    def _warm_up(self) -> None:
+        """Load the compiled kernels now, not in the first tick (see hil_bridge.compiled)."""
+        self._scratch = np.zeros(6)  # the integrals of the laws that keep none
+        self.step(self.initial_state(), [0.0] * 12, self.reference(0.0), 0.0)
+
+    def initial_state(self) -> tuple[float, ...]:
+        return ()
+
+    def reference(self, t: float) -> list[float]:
+        ref: list[float] = self.trajectory.reference(t)
+        return ref
+
+    def step(self, state: tuple[float, ...], y: Sequence[float], ref: Sequence[float],
+             t: float) -> tuple[tuple[float, ...], list[float]]:
+        integrals = np.array(state) if state else self._scratch
+        u = cascade_step(self.law_kind, self.gains, self.model, self.nominal, integrals,
+                         np.asarray(y, float), np.asarray(ref, float), self.dt)
+        return (tuple(integrals.tolist()) if state else state), u.tolist()
+
+    simulate_swarm = classmethod(lambda cls, cfgs: fly_cascades(cfgs))
+
+
+class QuadrotorPidCascade(QuadrotorCascade):
     @classmethod
     def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
         return {"params": PidCascadeParams, "vehicle": QuadrotorNominal, "trajectory": POSE_TRAJECTORIES}
@@ -81,23 +114,10 @@ class QuadrotorPidCascade:
         self.gains = np.array([[p.kp, p.ki, p.kd, p.integral_limit] for p in loops])
         self.model = np.zeros(12)  # PID cancels no model terms
         self.nominal = nominal_array(self.vehicle)
-        self.step(self.initial_state(), [0.0] * 12, self.reference(0.0), 0.0)  # warm-up (hil_bridge.compiled)
+        self._warm_up()
 
     def initial_state(self) -> tuple[float, ...]:
         return (0.0,) * 6  # the six integrals
-
-    def reference(self, t: float) -> list[float]:
-        ref: list[float] = self.trajectory.reference(t)
-        return ref
-
-    def step(self, state: tuple[float, ...], y: Sequence[float], ref: Sequence[float],
-             t: float) -> tuple[tuple[float, ...], list[float]]:
-        integrals = np.array(state)
-        u = cascade_step(PID, self.gains, self.model, self.nominal, integrals, np.asarray(y, float),
-                         np.asarray(ref, float), self.dt)
-        return tuple(integrals.tolist()), u.tolist()
-
-    simulate_swarm = classmethod(lambda cls, cfgs: fly_cascades(cfgs))
 
 
 def fly_cascades(cfgs: Sequence[Any]) -> Any:
