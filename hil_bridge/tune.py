@@ -260,8 +260,10 @@ def tune(cfg: Config, config_path: Path, method: str | None = None, quiet: bool 
         paths = write_result(cfg, config_path, keys, list(best), cost, history, method, out)
         if not quiet:
             done = int(30 * it / t.iterations)
+            how = ("compiled swarm" if evaluator.batched_evaluations == evaluator.evaluations
+                   else f"{t.workers} process{'es' if t.workers > 1 else ''}")
             print(f"\r{method} [{'#' * done}{'.' * (30 - done)}] {it}/{t.iterations}  best {cost:.6g}  "
-                  f"{time.perf_counter() - started:.0f} s", end="", file=sys.stderr, flush=True)
+                  f"{time.perf_counter() - started:.0f} s ({how})", end="", file=sys.stderr, flush=True)
 
     try:
         if method == "pso":
