@@ -24,7 +24,8 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-## bench: loop rate against a bare ping-pong, real-time pacing, plant cost
+## bench: loop rate against a bare ping-pong, real-time pacing, chains, swarm and tuning, plant cost,
+## the filter against real time (about 5 minutes)
 bench: $(STAMP)
 	$(BIN)/hil bench
 
