@@ -3,6 +3,8 @@
 Each one advances ``x`` by one step ``h`` of ``f(t, x, u)`` with ``u`` held constant (zero-order
 hold over the step), in a bounded time. States are plain lists of floats: for the small systems of
 this bench, Python float arithmetic is several times cheaper than numpy's per-call overhead.
+The multirotor (Iris) plant steps with these; the quadrotor has its own compiled RK4
+(``plant_node.quadrotor.advance_state``), which its swarm kernel calls too.
 """
 
 from __future__ import annotations

@@ -42,54 +42,30 @@ def expect(path: Path, key: str, fragment: str, overrides: tuple[str, ...] = ())
     assert str(path) in str(err) and key in str(err)
 
 
-def test_unknown_key(tmp_path: Path) -> None:
-    p = quad_with(tmp_path, **{"mass_kg = 0.486": "mass_kgs = 0.486"})
-    expect(p, "plant.params.mass_kgs", "unknown key")
+EDITS = {
+    # case: (line in quadrotor-pid.toml, its replacement, the key named, a fragment of what is expected)
+    "unknown_key": ("mass_kg = 0.486", "mass_kgs = 0.486", "plant.params.mass_kgs", "unknown key"),
+    "unknown_key_in_a_nested_gain_table": ("kp = 2.25\nki = 0.1", "kp = 2.25\nkii = 0.1",
+                                           "controller.params.x.kii", "unknown key"),
+    "wrong_type": ("control_rate_hz = 1000", 'control_rate_hz = "fast"', "run.control_rate_hz", "an integer"),
+    "wrong_list_length": ("position_m = [1.0, 0.0, 0.0]", "position_m = [1.0, 0.0]",
+                          "plant.initial.position_m", "a list of 3"),
+    "missing_value": ("duration_s = 20.0\n", "", "run.duration_s", "missing value"),
+    "missing_model": ('model = "quadrotor"\n', "", "plant.model", "missing value"),
+    "unknown_model_lists_the_known_ones": ('model = "quadrotor"', 'model = "quadcopter"', "plant.model",
+                                           "quadrotor"),
+    "unknown_trajectory_kind": ('kind = "helix"', 'kind = "spiral"', "controller.trajectory.kind", "helix"),
+    "out_of_range_value": ("mass_kg = 0.486", "mass_kg = -1.0", "plant.params.mass_kg", "> 0"),
+    "control_rate_must_divide_the_plant_rate": ("rate_hz = 1000 ", "rate_hz = 1500 ", "plant.rate_hz",
+                                                "whole multiple of run.control_rate_hz"),
+}
 
 
-def test_unknown_key_in_a_nested_gain_table(tmp_path: Path) -> None:
-    p = quad_with(tmp_path, **{"kp = 2.25\nki = 0.1": "kp = 2.25\nkii = 0.1"})
-    expect(p, "controller.params.x.kii", "unknown key")
-
-
-def test_wrong_type(tmp_path: Path) -> None:
-    p = quad_with(tmp_path, **{"control_rate_hz = 1000": 'control_rate_hz = "fast"'})
-    expect(p, "run.control_rate_hz", "an integer")
-
-
-def test_wrong_list_length(tmp_path: Path) -> None:
-    p = quad_with(tmp_path, **{"position_m = [1.0, 0.0, 0.0]": "position_m = [1.0, 0.0]"})
-    expect(p, "plant.initial.position_m", "a list of 3")
-
-
-def test_missing_value(tmp_path: Path) -> None:
-    p = quad_with(tmp_path, **{"duration_s = 20.0\n": ""})
-    expect(p, "run.duration_s", "missing value")
-
-
-def test_missing_model(tmp_path: Path) -> None:
-    p = quad_with(tmp_path, **{'model = "quadrotor"\n': ""})
-    expect(p, "plant.model", "missing value")
-
-
-def test_unknown_model_lists_the_known_ones(tmp_path: Path) -> None:
-    p = quad_with(tmp_path, **{'model = "quadrotor"': 'model = "quadcopter"'})
-    expect(p, "plant.model", "quadrotor")
-
-
-def test_unknown_trajectory_kind(tmp_path: Path) -> None:
-    p = quad_with(tmp_path, **{'kind = "helix"': 'kind = "spiral"'})
-    expect(p, "controller.trajectory.kind", "helix")
-
-
-def test_out_of_range_value(tmp_path: Path) -> None:
-    p = quad_with(tmp_path, **{"mass_kg = 0.486": "mass_kg = -1.0"})
-    expect(p, "plant.params.mass_kg", "> 0")
-
-
-def test_control_rate_must_divide_the_plant_rate(tmp_path: Path) -> None:
-    p = quad_with(tmp_path, **{"rate_hz = 1000 ": "rate_hz = 1500 "})
-    expect(p, "plant.rate_hz", "whole multiple of run.control_rate_hz")
+@pytest.mark.parametrize("case", sorted(EDITS))
+def test_a_wrong_line_is_refused_naming_its_key(tmp_path: Path, case: str) -> None:
+    old, new, key, fragment = EDITS[case]
+    assert old in QUAD.read_text()  # the edit applies: the error comes from it
+    expect(quad_with(tmp_path, **{old: new}), key, fragment)
 
 
 def test_duration_must_be_whole_ticks(tmp_path: Path) -> None:

@@ -125,6 +125,23 @@ def test_rk4_is_fourth_order() -> None:
     assert err(euler_step, 200) / err(euler_step, 400) == pytest.approx(2.0, rel=0.05)
 
 
+def test_the_compiled_stepping_is_fourth_order_rk4_and_first_order_euler() -> None:
+    """The quadrotor steps with its own compiled RK4 (plant_node.quadrotor.advance_state), not
+    the Python integrators above. On the rotor lag w' = (w_cmd - w) / tau, exact
+    w_cmd + (w0 - w_cmd) exp(-t / tau): halving h divides RK4's error by about 16, Euler's by 2."""
+    from plant_node.quadrotor import EULER, RK4, advance_state, coefficients
+    c, w_cmd = coefficients(P), np.full(4, 300.0)
+    x0 = np.zeros(16)
+    x0[12:] = 100.0
+    exact = 300.0 + (100.0 - 300.0) * math.exp(-0.1 / P.motor_tau_s)
+
+    def err(method: int, n: int) -> float:
+        return abs(float(advance_state(x0, w_cmd, c, 0.1 / n, n, method)[12]) - exact)
+
+    assert err(RK4, 40) / err(RK4, 80) == pytest.approx(16.0, rel=0.1)
+    assert err(EULER, 200) / err(EULER, 400) == pytest.approx(2.0, rel=0.05)
+
+
 def test_substeps_integrate_the_same_trajectory_more_finely() -> None:
     """10 sub-steps per tick at 100 Hz land where 1 sub-step at 1 kHz does (same h)."""
     u = [P.mass_kg * GRAVITY_M_S2 * 1.1, 0.001, -0.002, 0.0005]
