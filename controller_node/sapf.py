@@ -28,6 +28,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from hil_bridge.compiled import kernel
 from hil_bridge.config import ConfigError
 from hil_bridge.interfaces import ConfigTypes
 from hil_bridge.signals import SignalTable
@@ -114,28 +115,39 @@ class Synergetic:
 CURRENT_LAWS = {"none": NoFilter, "hysteresis": Hysteresis, "smc": SlidingMode, "sc": Synergetic}
 
 
+# The controller's state vector (one float64 array per run, updated in place by each step).
+(V1, V2, THETA, PLL_I, F1, F2, VS_PREV, VPCC_PREV, VC_SUM, VC_NEXT, VC_COUNT, VDC_I, E_I, IC_REF_LAST,
+ U_LAST) = range(15)
+STATE_SIZE = 15
+# The law's parameters, in the order of ``SapfController.params``.
+(P_H, P_W0, P_SOGI_K, P_PLL_WN, P_PLL_ZETA, P_KP, P_KI, P_LIMIT, P_HALF_CYCLE, P_ENABLE_S, P_KIND, P_BAND,
+ P_LF, P_RF, P_LAMBDA, P_T, P_K_SMC, P_BOUNDARY) = range(18)
+KINDS = {"none": 0, "hysteresis": 1, "smc": 2, "sc": 3}
+
+
 @dataclass
 class SapfState:
     """The controller's state, updated in place by each step (one object per run)."""
 
-    v1: float = 0.0
-    v2: float = 0.0
-    theta: float = 0.0
-    pll_integral: float = 0.0
-    f1: float = 0.0
-    f2: float = 0.0
-    vs_prev: float = 0.0
-    vpcc_prev: float = 0.0
-    vc_window: list[float] = field(default_factory=list)
-    vc_sum: float = 0.0
-    vc_next: int = 0
-    vdc_integral: float = 0.0
-    e_integral: float = 0.0
-    ic_ref_last: float = math.nan
-    u_last: float = 1.0
-    extras: list[float] = field(default_factory=list)
+    values: np.ndarray = field(default_factory=lambda: _initial_values())
+    """The state vector, indexed by ``V1`` .. ``U_LAST``."""
+    window: np.ndarray = field(default_factory=lambda: np.zeros(1))
+    """The last half-cycle of Vc samples (a ring, ``values[VC_NEXT]`` the oldest)."""
+    extras: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    """What the last step recorded: i_s*, i_c*, theta, k, Vc filtered, v_f."""
+
+    @property
+    def theta(self) -> float:
+        return float(self.values[THETA])
 
 
+def _initial_values() -> np.ndarray:
+    v = np.zeros(STATE_SIZE)
+    v[IC_REF_LAST], v[U_LAST] = math.nan, 1.0
+    return v
+
+
+@kernel
 def sogi(v1: float, v2: float, v_prev: float, v: float, w: float, k: float,
          h: float) -> tuple[float, float]:
     """One step of the second-order generalised integrator: v1 in phase with v, v2 lagging 90 deg.
@@ -151,6 +163,80 @@ def sogi(v1: float, v2: float, v_prev: float, v: float, w: float, k: float,
     n1 = (1.0 - ka - a * a) * v1 - 2.0 * a * v2 + drive
     n2 = 2.0 * a * v1 + (1.0 + ka - a * a) * v2 + a * drive
     return n1 / det, n2 / det
+
+
+@kernel
+def control_step(st: np.ndarray, window: np.ndarray, par: np.ndarray, v_s: float, v_pcc: float, i_l: float,
+                 i_c: float, vc: float, vc_ref: float, t: float, extras: np.ndarray) -> tuple[float, float]:
+    """One tick of the law: the state ``st`` and ``window`` updated in place, ``extras`` written;
+    returns (u, gate enable)."""
+    h, w0, wn, zeta = par[P_H], par[P_W0], par[P_PLL_WN], par[P_PLL_ZETA]
+    # PLL on the source voltage
+    w = st[PLL_I] + w0
+    st[V1], st[V2] = sogi(st[V1], st[V2], st[VS_PREV], v_s, w, par[P_SOGI_K], h)
+    st[VS_PREV] = v_s
+    amp = math.hypot(st[V1], st[V2])
+    eps = (st[V1] * math.cos(st[THETA]) + st[V2] * math.sin(st[THETA])) / amp if amp > 1e-9 else 0.0
+    st[PLL_I] += wn ** 2 * eps * h
+    w_hat = min(max(w0 + st[PLL_I] + 2.0 * zeta * wn * eps, 0.5 * w0), 1.5 * w0)
+    st[THETA] = (st[THETA] + w_hat * h) % TWO_PI
+    st[F1], st[F2] = sogi(st[F1], st[F2], st[VPCC_PREV], v_pcc, w, par[P_SOGI_K], h)  # the PCC's fundamental
+    st[VPCC_PREV] = v_pcc
+    # DC-link PI on Vc averaged over a half-cycle
+    if par[P_HALF_CYCLE] != 0.0:
+        size = window.shape[0]
+        if st[VC_COUNT] < size:
+            window[int(st[VC_COUNT])] = vc
+            st[VC_COUNT] += 1.0
+            st[VC_SUM] += vc
+        else:
+            nxt = int(st[VC_NEXT])
+            st[VC_SUM] += vc - window[nxt]
+            window[nxt] = vc
+            st[VC_NEXT] = (nxt + 1) % size
+        vc_f = st[VC_SUM] / st[VC_COUNT]
+    else:
+        vc_f = vc
+    ev = vc_ref - vc_f
+    limit, kind = par[P_LIMIT], int(par[P_KIND])
+    enabled = t >= par[P_ENABLE_S] and kind != KIND_NONE
+    if enabled:  # no integration while the gates are off (nothing acts on the error)
+        st[VDC_I] = min(max(st[VDC_I] + par[P_KI] * ev * h, -limit), limit)
+    k = min(max(par[P_KP] * ev + st[VDC_I], -limit), limit)
+    i_s_ref = k * math.sin(st[THETA])
+    i_c_ref = i_s_ref - i_l
+    di_ref = 0.0 if math.isnan(st[IC_REF_LAST]) else (i_c_ref - st[IC_REF_LAST]) / h
+    st[IC_REF_LAST] = i_c_ref
+    e = i_c - i_c_ref
+    extras[0], extras[1], extras[2] = i_s_ref, i_c_ref, st[THETA]
+    extras[3], extras[4], extras[5] = k, vc_f, st[F1]
+    # the current loop
+    if not enabled:
+        st[E_I] = 0.0
+        return 0.0, 0.0
+    if kind == KIND_HYSTERESIS:
+        if e > par[P_BAND]:
+            st[U_LAST] = 1.0
+        elif e < -par[P_BAND]:
+            st[U_LAST] = -1.0
+        return st[U_LAST], 1.0
+    lf, rf, lam = par[P_LF], par[P_RF], par[P_LAMBDA]
+    integral = st[E_I] + e * h
+    s = e + lam * integral
+    if kind == KIND_SC:
+        drive = s / par[P_T]
+    else:
+        phi = par[P_BOUNDARY]
+        drive = par[P_K_SMC] * (min(max(s / phi, -1.0), 1.0) if phi > 0 else math.copysign(1.0, s) if s != 0.0
+                                else 0.0)
+    vc = max(vc, 1.0)  # an unmeasured or discharged link: avoid dividing by ~0
+    d = (st[F1] - rf * i_c - lf * di_ref + lf * lam * e + lf * drive) / vc
+    if -1.0 <= d <= 1.0:
+        st[E_I] = integral  # integrate only while unsaturated (anti-windup)
+    return min(max(d, -1.0), 1.0), 1.0
+
+
+KIND_NONE, KIND_HYSTERESIS, KIND_SMC, KIND_SC = 0, 1, 2, 3
 
 
 class SapfController:
@@ -198,9 +284,18 @@ class SapfController:
         self.w0 = TWO_PI * self.nominal.frequency_hz
         self.kp_v, self.ki_v = self.dc.gains(self.nominal)
         self.window = max(1, round(1.0 / (2.0 * self.nominal.frequency_hz * dt_s)))
+        c, nom = self.current, self.nominal
+        self.params = np.array([
+            dt_s, self.w0, self.pll.sogi_gain, self.pll.wn_rad_s, self.pll.zeta, self.kp_v, self.ki_v,
+            self.dc.amplitude_limit_a, float(self.dc.half_cycle_filter), self.gates.enable_s, KINDS[c.kind],
+            getattr(c, "band_a", 0.0), nom.filter_inductance_h, nom.filter_resistance_ohm,
+            getattr(c, "lambda_1_s", 0.0), getattr(c, "t_s", 1.0), getattr(c, "k_a_s", 0.0),
+            getattr(c, "boundary_a", 0.0)])
+        """The law's parameters, indexed by ``P_H`` .. ``P_BOUNDARY`` (for :func:`control_step`)."""
+        self.step(self.initial_state(), [0.0] * 6, [self.dc.reference_v], 0.0)  # warm-up: hil_bridge.compiled
 
     def initial_state(self) -> SapfState:
-        return SapfState()
+        return SapfState(window=np.zeros(self.window if self.dc.half_cycle_filter else 1))
 
     def reference(self, t: float) -> list[float]:
         v = self.dc.reference_v
@@ -212,74 +307,17 @@ class SapfController:
     def step(self, st: SapfState, y: Sequence[float], ref: Sequence[float],
              t: float) -> tuple[SapfState, list[float]]:
         v_s, v_pcc, _, i_l, i_c, vc = y
-        h, _nom, pll = self.h, self.nominal, self.pll
-        # PLL on the source voltage
-        w = st.pll_integral + self.w0
-        st.v1, st.v2 = sogi(st.v1, st.v2, st.vs_prev, v_s, w, pll.sogi_gain, h)
-        st.vs_prev = v_s
-        amp = math.hypot(st.v1, st.v2)
-        eps = (st.v1 * math.cos(st.theta) + st.v2 * math.sin(st.theta)) / amp if amp > 1e-9 else 0.0
-        st.pll_integral += pll.wn_rad_s ** 2 * eps * h
-        w_hat = min(max(self.w0 + st.pll_integral + 2.0 * pll.zeta * pll.wn_rad_s * eps, 0.5 * self.w0),
-                    1.5 * self.w0)
-        st.theta = (st.theta + w_hat * h) % TWO_PI
-        st.f1, st.f2 = sogi(st.f1, st.f2, st.vpcc_prev, v_pcc, w, pll.sogi_gain, h)  # the PCC's fundamental
-        st.vpcc_prev = v_pcc
-        # DC-link PI on Vc averaged over a half-cycle
-        if self.dc.half_cycle_filter:
-            if len(st.vc_window) < self.window:
-                st.vc_window.append(vc)
-                st.vc_sum += vc
-            else:
-                st.vc_sum += vc - st.vc_window[st.vc_next]
-                st.vc_window[st.vc_next] = vc
-                st.vc_next = (st.vc_next + 1) % self.window
-            vc_f = st.vc_sum / len(st.vc_window)
-        else:
-            vc_f = vc
-        ev = ref[0] - vc_f
-        limit = self.dc.amplitude_limit_a
-        enabled = t >= self.gates.enable_s and not isinstance(self.current, NoFilter)
-        if enabled:  # no integration while the gates are off (nothing acts on the error)
-            st.vdc_integral = min(max(st.vdc_integral + self.ki_v * ev * h, -limit), limit)
-        k = min(max(self.kp_v * ev + st.vdc_integral, -limit), limit)
-        i_s_ref = k * math.sin(st.theta)
-        i_c_ref = i_s_ref - i_l
-        di_ref = 0.0 if math.isnan(st.ic_ref_last) else (i_c_ref - st.ic_ref_last) / h
-        st.ic_ref_last = i_c_ref
-        e = i_c - i_c_ref
-        u = self._inner(st, e, st.f1, i_c, vc, di_ref, enabled)
-        st.extras = [i_s_ref, i_c_ref, st.theta, k, vc_f, st.f1]
-        return st, [u, 1.0 if enabled else 0.0]
-
-    def _inner(self, st: SapfState, e: float, v_f: float, i_c: float, vc: float, di_ref: float,
-               enabled: bool) -> float:
-        c = self.current
-        if not enabled:
-            st.e_integral = 0.0
-            return 0.0
-        if isinstance(c, Hysteresis):
-            if e > c.band_a:
-                st.u_last = 1.0
-            elif e < -c.band_a:
-                st.u_last = -1.0
-            return st.u_last
-        lf, rf, h = self.nominal.filter_inductance_h, self.nominal.filter_resistance_ohm, self.h
-        integral = st.e_integral + e * h
-        s = e + c.lambda_1_s * integral
-        if isinstance(c, Synergetic):
-            drive = s / c.t_s
-        else:
-            drive = c.k_a_s * (min(max(s / c.boundary_a, -1.0), 1.0) if c.boundary_a > 0
-                               else math.copysign(1.0, s) if s != 0.0 else 0.0)
-        vc = max(vc, 1.0)  # an unmeasured or discharged link: avoid dividing by ~0
-        d = (v_f - rf * i_c - lf * di_ref + lf * c.lambda_1_s * e + lf * drive) / vc
-        if -1.0 <= d <= 1.0:
-            st.e_integral = integral  # integrate only while unsaturated (anti-windup)
-        return float(min(max(d, -1.0), 1.0))
+        u, enable = control_step(st.values, st.window, self.params, v_s, v_pcc, i_l, i_c, vc, ref[0], t,
+                                 st.extras)
+        return st, [u, enable]
 
     def extras_row(self, st: SapfState) -> list[float]:
-        return list(st.extras) if st.extras else [0.0] * len(self.extras)
+        return st.extras.tolist()  # type: ignore[no-any-return]
+
+    def offline_lane(self, plant_core: Any, ctrl_core: Any) -> Any:
+        """The compiled offline loop for this run (``controller_node.sapf_offline``), or None."""
+        from controller_node.sapf_offline import lane
+        return lane(plant_core, ctrl_core)
 
 
 @dataclass(frozen=True)

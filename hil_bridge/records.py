@@ -49,6 +49,15 @@ class Recorder:
         if time.monotonic() >= self._next_flush:
             self.flush()
 
+    def write_block(self, rows: np.ndarray) -> None:
+        """Append rows at once (a 2-D array, one column per record column)."""
+        if rows.ndim != 2 or rows.shape[1] != self.n:
+            raise ValueError(f"{self.base.name}: block of shape {rows.shape}, expected (rows, {self.n})")
+        self._rows.frombytes(np.ascontiguousarray(rows, dtype="<f8").tobytes())
+        self.rows += len(rows)
+        if time.monotonic() >= self._next_flush:
+            self.flush()
+
     def flush(self) -> None:
         self._rows.tofile(self._file)
         self._file.flush()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import gc
 import json
 import math
+import os
 import signal
 import time
 from collections.abc import Callable, Sequence
@@ -184,16 +185,31 @@ class Outcome:
 
 
 def simulate(cfg: Config, out_dir: Path) -> Outcome:
-    """The offline run: both cores in one process, no sockets, the same tick semantics."""
+    """The offline run: both cores in one process, no sockets, the same tick semantics.
+
+    A law may offer a compiled loop over both cores (``offline_lane(plant_core, ctrl_core)``,
+    None when it does not know the run's chains) that records the same rows; otherwise the
+    loop below runs."""
     plant, ctrl = PlantCore(cfg), ControllerCore(cfg)
     model = plant.model
     prec = Recorder(out_dir / "plant", plant.columns, PLANT_TIMING, plant.groups)
     crec = Recorder(out_dir / "controller", ctrl.columns, CONTROLLER_TIMING, ctrl.groups)
     out = Outcome("offline")
+    lane = offline_lane(plant, ctrl)
     x = model.initial_state()
+
+    def write(prows: np.ndarray, crows: np.ndarray) -> None:
+        prec.write_block(prows)
+        crec.write_block(crows)
+
     start = time.perf_counter()
     try:
-        for k in range(cfg.run.ticks):
+        if lane is not None:
+            try:
+                lane.run(cfg.run.ticks, write)
+            finally:
+                out.ticks = lane.ticks
+        for k in range(0 if lane is None else cfg.run.ticks, cfg.run.ticks):
             wire_u, crow = ctrl.step(k, plant.outbound(x, k))
             crec.write(crow)
             plant.inbound(k, wire_u)
@@ -210,6 +226,15 @@ def simulate(cfg: Config, out_dir: Path) -> Outcome:
         crec.close()
         out.write(out_dir)
     return out
+
+
+def offline_lane(plant: PlantCore, ctrl: ControllerCore) -> Any:
+    """The law's compiled offline loop for these cores, or None (``HIL_PYTHON_LOOP=1``: always None,
+    to compare the two)."""
+    hook = getattr(ctrl.law, "offline_lane", None)
+    if hook is None or os.environ.get("HIL_PYTHON_LOOP") == "1":
+        return None
+    return hook(plant, ctrl)
 
 
 class StopFlag:

@@ -27,7 +27,7 @@ import tomli_w
 from hil_bridge import config, metrics
 from hil_bridge.compiled import set_threads
 from hil_bridge.config import Config, TuneSection
-from hil_bridge.runtime import ControllerCore, Diverged, PlantCore
+from hil_bridge.runtime import PLANT_TIMING, ControllerCore, Diverged, PlantCore, offline_lane
 from hil_bridge.signals import SignalTable
 
 DIVERGED_COST = 1e12
@@ -108,6 +108,19 @@ def run_cost(cfg: Config, tune: TuneSection) -> float:
     plant, ctrl = PlantCore(cfg), ControllerCore(cfg)
     n = cfg.run.ticks
     n_in, n_ref, n_out = len(ctrl.law.inputs), len(ctrl.law.references), len(ctrl.law.outputs)
+    lane = offline_lane(plant, ctrl)
+    if lane is not None:  # the law's compiled loop: the same rows as the loop below
+        blocks: list[tuple[np.ndarray, np.ndarray]] = []
+        try:
+            lane.run(n, lambda p, c: blocks.append((p.copy(), c.copy())))
+        except Diverged:
+            return DIVERGED_COST
+        prows, crows = (np.concatenate([b[i] for b in blocks]) for i in (0, 1))
+        first_state = len(PLANT_TIMING) + 2
+        law_cols = crows[:, 3 + n_in:]
+        return flight_cost(cfg, tune, prows[:, first_state:first_state + len(plant.model.state)],
+                           np.hstack([law_cols[:, :n_ref], law_cols[:, n_ref + n_out:]]),
+                           law_cols[:, n_ref:n_ref + n_out])
     states = np.empty((n, len(plant.model.state)))
     refs = np.empty((n, n_ref + len(ctrl.extras)))
     commands = np.empty((n, n_out))

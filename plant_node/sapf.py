@@ -110,13 +110,18 @@ class SapfInitial:
     load_capacitor_v: float = field(default=0.0, metadata={"min": 0.0})
 
 
+GUARDS = 5
+"""Guards per topology, at most: three of the diode bridge and two of the inverter (unused rows
+are zero, and a zero guard never fires)."""
+
+
 @kernel
 def propagate(z: np.ndarray, p0: np.ndarray, g0: np.ndarray, p1: np.ndarray, g1: np.ndarray, frac: float,
-              n: int) -> tuple[np.ndarray, int, int]:
-    """Up to ``n`` sub-steps of one topology from ``z``, stopping after the first sub-step at which
-    a guard fires. ``p*[j]`` are the propagators over j + 1 sub-steps and ``g*[j]`` the guards
-    after them, at the two duty grid points around the command (``frac`` between them). Returns
-    (the state, the sub-steps taken, the index of the first guard that fired or -1)."""
+              n: int, out: np.ndarray) -> tuple[int, int]:
+    """Up to ``n`` sub-steps of one topology from ``z`` into ``out``, stopping after the first
+    sub-step at which a guard fires. ``p*[j]`` are the propagators over j + 1 sub-steps and
+    ``g*[j]`` the guards after them, at the two duty grid points around the command (``frac``
+    between them). Returns (the sub-steps taken, the index of the first guard that fired or -1)."""
     size, guards = z.shape[0], g0.shape[1]
     end, fired = n - 1, -1
     for j in range(n):
@@ -130,35 +135,163 @@ def propagate(z: np.ndarray, p0: np.ndarray, g0: np.ndarray, p1: np.ndarray, g1:
         if fired >= 0:
             end = j
             break
-    out = np.zeros(size)
     for r in range(size):
         s = 0.0
         for m in range(size):
             s += (p0[end, r, m] + frac * (p1[end, r, m] - p0[end, r, m])) * z[m]
         out[r] = s
-    return out, end + 1, fired
+    return end + 1, fired
 
 
-class Propagators:
-    """exp(A h)^j for j = 1..n, per topology key, computed on first use."""
+@kernel
+def switch(bridge: int, mode: int, guard: int, z: np.ndarray) -> tuple[int, int]:
+    """The topology after guard ``guard`` fired, with ``z`` projected onto its constraints."""
+    bridge_guards = 3 if bridge == OVERLAP else 2
+    if guard < bridge_guards:
+        if bridge == OFF:
+            bridge = POS_ if guard == 0 else NEG
+        elif bridge == OVERLAP:
+            bridge = POS_ if guard == 0 else NEG if guard == 1 else OFF
+        else:
+            bridge = OFF if guard == 0 else OVERLAP
+    elif mode == DIODE_POS or mode == DIODE_NEG:
+        mode = BLOCKED
+        z[IC] = 0.0
+    else:  # blocked, and |v_pcc| exceeds Vc
+        mode = DIODE_POS if guard == bridge_guards else DIODE_NEG
+    if bridge == OFF:
+        z[ILL] = 0.0
+        z[IS] = z[IC]
+    elif (bridge == POS_ or bridge == NEG) and guard < bridge_guards:
+        z[ILL] = max(z[ILL], 0.0)
+        z[IS] = z[IC] + (z[ILL] if bridge == POS_ else -z[ILL])
+    return bridge, mode
 
-    def __init__(self, build: Any, n: int, h: float) -> None:
+
+@kernel
+def advance_state(x: np.ndarray, duty_in: float, enable: float, t0: float, load: int, n_left: int,
+                  slot: np.ndarray, p: np.ndarray, g: np.ndarray, source: np.ndarray, w0: float,
+                  out: np.ndarray) -> int:
+    """``n_left`` sub-steps of the circuit from state ``x`` (at time ``t0``) into ``out``, the
+    command held; diode and inverter events end a stretch and switch the topology.
+
+    ``slot[bridge, mode, duty index, load]`` is the row of ``p`` and ``g`` (see
+    :class:`Topologies`) that holds a topology, or -1 while it is not computed yet: the kernel
+    then returns that topology's flat index into ``slot`` and leaves ``out`` unwritten; the
+    caller computes it and calls again. Returns -1 when done. ``source`` holds (order, amplitude,
+    phase) of each source component, the fundamental first."""
+    bridge, mode = int(x[5]), int(x[6])
+    enabled = enable >= 0.5
+    duty = min(max(duty_in, -1.0), 1.0)
+    switchings = x[8] + (1.0 if enabled and duty != x[7] and abs(duty - x[7]) >= 1.5 else 0.0)
+    if enabled:
+        mode = ACTIVE
+    elif mode == ACTIVE:  # gates just disabled: the freewheeling diodes carry i_c to zero
+        mode = DIODE_POS if x[IC] > 0 else DIODE_NEG if x[IC] < 0 else BLOCKED
+    size = p.shape[2]
+    z, nxt = np.empty(size), np.empty(size)
+    z[:5] = x[:5]
+    for k in range(source.shape[0]):
+        arg = source[k, 0] * w0 * t0 + source[k, 2]
+        z[5 + 2 * k] = math.sin(arg)
+        z[6 + 2 * k] = math.cos(arg)
+    pos = duty * (GRID / 2) + GRID / 2
+    lo = min(int(pos), GRID - 1)
+    frac = pos - lo
+    loads = int(slot.shape[3])
+    done = 0
+    while done < n_left:
+        active = mode == ACTIVE
+        u0 = lo if active else 0
+        s0 = slot[bridge, mode, u0, load]
+        if s0 < 0:
+            return ((bridge * 4 + mode) * (GRID + 1) + u0) * loads + load
+        s1 = s0
+        if active and frac != 0.0:
+            s1 = slot[bridge, mode, lo + 1, load]
+            if s1 < 0:
+                return ((bridge * 4 + mode) * (GRID + 1) + lo + 1) * loads + load
+        steps, guard = propagate(z, p[s0], g[s0], p[s1], g[s1], frac if active else 0.0, n_left - done, nxt)
+        z[:] = nxt
+        if guard < 0:  # no event in the stretch
+            break
+        done += steps
+        bridge, mode = switch(bridge, mode, guard, z)
+    out[:5] = z[:5]
+    out[5], out[6] = bridge, mode
+    out[7] = duty if enabled else 0.0
+    out[8] = switchings
+    return -1
+
+
+@kernel
+def load_connected(t: float, on_s: float, off_s: float) -> int:
+    """1 while the load step's resistor is connected at ``t`` (negative times: never)."""
+    return int(on_s >= 0.0 and t >= on_s - 1e-12 and not (0.0 <= off_s <= t + 1e-12))
+
+
+@kernel
+def observe(x: np.ndarray, t: float, source: np.ndarray, w0: float,
+            pcc: np.ndarray) -> tuple[float, float, float]:
+    """(vs, v_pcc, i_L) of state ``x`` at time ``t``. ``pcc[bridge, mode, 0]`` . z is v_pcc with
+    the bridge output at zero and ``pcc[bridge, mode, 1]`` . z its coefficient of w."""
+    bridge, mode = int(x[5]), int(x[6])
+    w = x[7] if mode == ACTIVE else 1.0 if mode == DIODE_POS else -1.0 if mode == DIODE_NEG else 0.0
+    base, slope = pcc[bridge, mode, 0], pcc[bridge, mode, 1]
+    vs = 0.0
+    a = 0.0
+    b = 0.0
+    for m in range(5):
+        a += base[m] * x[m]
+        b += slope[m] * x[m]
+    for k in range(source.shape[0]):
+        arg = source[k, 0] * w0 * t + source[k, 2]
+        sn, cs = math.sin(arg), math.cos(arg)
+        vs += source[k, 1] * sn
+        a += base[5 + 2 * k] * sn
+        a += base[6 + 2 * k] * cs
+        b += slope[5 + 2 * k] * sn
+        b += slope[6 + 2 * k] * cs
+    if bridge == OFF:
+        i_l = 0.0
+    elif bridge == POS_:
+        i_l = x[ILL]
+    elif bridge == NEG:
+        i_l = -x[ILL]
+    else:
+        i_l = x[IS] - x[IC]
+    return vs, a + w * b, i_l
+
+
+class Topologies:
+    """exp(A h)^j for j = 1..n and the guards after each, per topology, computed on first use.
+
+    Kept in arrays a kernel indexes: ``slot[bridge, mode, duty index, load]`` is the row of ``p``
+    (propagators, (rows, n, size, size)) and ``g`` (guards, (rows, n, GUARDS, size)), -1 until
+    computed."""
+
+    def __init__(self, build: Any, n: int, h: float, size: int) -> None:
         self.build, self.n, self.h = build, n, h
-        self._cache: dict[tuple[int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self.slot = np.full((4, 4, GRID + 1, 2), -1, dtype=np.int64)
+        self.p = np.empty((8, n, size, size))
+        self.g = np.zeros((8, n, GUARDS, size))
+        self.used = 0
 
-    def powers(self, key: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
-        """(P, GP): P[j] = exp(A h)^(j+1), GP[j] = G P[j] (the guards after j+1 sub-steps)."""
-        hit = self._cache.get(key)
-        if hit is None:
-            a, g = self.build(key)
-            step = scipy.linalg.expm(a * self.h)
-            p = np.empty((self.n, *a.shape))
-            p[0] = step
-            for j in range(1, self.n):
-                p[j] = p[j - 1] @ step
-            hit = (p, np.einsum("kn,jnm->jkm", g, p))
-            self._cache[key] = hit
-        return hit
+    def add(self, flat: int) -> None:
+        """Compute the topology at flat index ``flat`` of ``slot``."""
+        key = tuple(int(i) for i in np.unravel_index(flat, self.slot.shape))
+        a, g = self.build(key)
+        step = scipy.linalg.expm(a * self.h)
+        if self.used == len(self.p):
+            self.p = np.concatenate([self.p, np.empty_like(self.p)])
+            self.g = np.concatenate([self.g, np.zeros_like(self.g)])
+        p = self.p[self.used]
+        p[0] = step
+        for j in range(1, self.n):
+            p[j] = p[j - 1] @ step
+        self.g[self.used, :, :len(g)] = np.einsum("kn,jnm->jkm", g, p)
+        self.slot[key] = self.used
+        self.used += 1
 
 
 class SapfPlant:
@@ -204,9 +337,16 @@ class SapfPlant:
         self.components = [(1, s.peak_v, s.phase_rad)] + [
             (h, s.peak_v * pct / 100.0, ph) for h, pct, ph in zip(s.harmonic_orders, s.harmonic_pct, phases)]
         self.size = 5 + 2 * len(self.components)
-        self.props = Propagators(self._matrices, substeps, self.h)
+        self.source_table = np.array(self.components, dtype=float)
+        self.topologies = Topologies(self._matrices, substeps, self.h, self.size)
+        self.pcc = np.array([[[self._pcc_row(b, m, 0.0), self._pcc_row(b, m, 1.0) - self._pcc_row(b, m, 0.0)]
+                              for m in range(4)] for b in range(4)])
+        """v_pcc = pcc[bridge, mode, 0] . z + w pcc[bridge, mode, 1] . z, per topology."""
         self._memo: tuple[float, list[float], tuple[float, float, float]] | None = None
-        self._pcc_rows: dict[tuple[int, int], tuple[list[float], list[float]]] = {}
+        self._out = np.empty(len(self.state))
+        x = self.initial_state()
+        self.advance(x, [0.0, 0.0], 0, 0, 1)  # warm-up (hil_bridge.compiled)
+        self._observe_now(x, 0.0)
 
     # -- the circuit as linear algebra --------------------------------------------------------
 
@@ -294,58 +434,18 @@ class SapfPlant:
         return out
 
     def _load(self, t: float) -> int:
-        s = self.load_step
-        return int(s.on_s >= 0.0 and t >= s.on_s - 1e-12 and not (0.0 <= s.off_s <= t + 1e-12))
+        return load_connected(t, self.load_step.on_s, self.load_step.off_s)
 
     def advance(self, x: Sequence[float], u: Sequence[float], tick: int, first: int = 0,
                 count: int | None = None) -> list[float]:
         n_left = self.substeps - first if count is None else count
         t0 = (tick * self.substeps + first) * self.h
-        load = self._load(tick * self.dt_s)
-        bridge, mode = int(x[5]), int(x[6])
-        enabled = u[1] >= 0.5
-        duty = min(max(u[0], -1.0), 1.0)
-        switchings = x[8] + (1.0 if enabled and duty != x[7] and abs(duty - x[7]) >= 1.5 else 0.0)
-        if enabled:
-            mode = ACTIVE
-        elif mode == ACTIVE:  # gates just disabled: the freewheeling diodes carry i_c to zero
-            mode = DIODE_POS if x[IC] > 0 else DIODE_NEG if x[IC] < 0 else BLOCKED
-        z = np.array([*x[:5], *self._source_state(t0)])
-        pos = duty * (GRID / 2) + GRID / 2
-        lo = min(int(pos), GRID - 1)
-        frac = pos - lo
-        done = 0
-        while done < n_left:
-            if mode != ACTIVE or frac == 0.0:
-                p0, g0 = p1, g1 = self.props.powers((bridge, mode, lo if mode == ACTIVE else 0, load))
-            else:
-                p0, g0 = self.props.powers((bridge, mode, lo, load))
-                p1, g1 = self.props.powers((bridge, mode, lo + 1, load))
-            z, steps, guard = propagate(z, p0, g0, p1, g1, frac if mode == ACTIVE else 0.0, n_left - done)
-            if guard < 0:  # no event in the stretch
-                break
-            done += steps
-            bridge, mode = self._switch(bridge, mode, guard, z)
-        return [*z[:5].tolist(), float(bridge), float(mode), duty if enabled else 0.0, switchings]
-
-    def _switch(self, bridge: int, mode: int, guard: int, z: np.ndarray) -> tuple[int, int]:
-        """The topology after guard ``guard`` fired, with ``z`` projected onto its constraints."""
-        bridge_guards = {OFF: 2, POS_: 2, NEG: 2, OVERLAP: 3}[bridge]
-        if guard < bridge_guards:
-            bridge = {OFF: (POS_, NEG), POS_: (OFF, OVERLAP), NEG: (OFF, OVERLAP),
-                      OVERLAP: (POS_, NEG, OFF)}[bridge][guard]
-        elif mode in (DIODE_POS, DIODE_NEG):
-            mode = BLOCKED
-            z[IC] = 0.0
-        else:  # blocked, and |v_pcc| exceeds Vc
-            mode = DIODE_POS if guard == bridge_guards else DIODE_NEG
-        if bridge == OFF:
-            z[ILL] = 0.0
-            z[IS] = z[IC]
-        elif bridge in (POS_, NEG) and guard < bridge_guards:
-            z[ILL] = max(z[ILL], 0.0)
-            z[IS] = z[IC] + (z[ILL] if bridge == POS_ else -z[ILL])
-        return bridge, mode
+        xa = np.asarray(x, dtype=float)
+        top, out = self.topologies, self._out
+        while (missing := advance_state(xa, u[0], u[1], t0, self._load(tick * self.dt_s), n_left, top.slot,
+                                        top.p, top.g, self.source_table, self.w0, out)) >= 0:
+            top.add(missing)
+        return out.tolist()
 
     def v_source(self, t: float) -> float:
         return float(sum(amp * math.sin(order * self.w0 * t + ph) for order, amp, ph in self.components))
@@ -360,18 +460,7 @@ class SapfPlant:
         return out
 
     def _observe_now(self, x: Sequence[float], t: float) -> tuple[float, float, float]:
-        bridge, mode = int(x[5]), int(x[6])
-        w = x[7] if mode == ACTIVE else self._w(mode, 0)
-        key = (bridge, mode)
-        rows = self._pcc_rows.get(key)
-        if rows is None:  # v_pcc = base . z + w * (coefficient of w Vc) . z, per topology
-            base = self._pcc_row(bridge, mode, 0.0)
-            rows = self._pcc_rows[key] = (base.tolist(), (self._pcc_row(bridge, mode, 1.0) - base).tolist())
-        base_row, w_row = rows
-        z = [*x[:5], *self._source_state(t)]
-        v_pcc = sum(b * zi for b, zi in zip(base_row, z)) + w * sum(c * zi for c, zi in zip(w_row, z))
-        i_l = {OFF: 0.0, POS_: x[ILL], NEG: -x[ILL]}.get(bridge, x[IS] - x[IC])
-        return self.v_source(t), v_pcc, i_l
+        return observe(np.asarray(x, dtype=float), t, self.source_table, self.w0, self.pcc)
 
     def measure(self, x: Sequence[float], tick: int) -> list[float]:
         vs, v_pcc, i_l = self._observe(x, tick * self.dt_s)

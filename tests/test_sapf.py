@@ -13,6 +13,7 @@ from conftest import ROOT, hil
 from controller_node.sapf import DcLink, SapfController, SapfNominal
 from hil_bridge import config, power
 from hil_bridge.config import ConfigError
+from hil_bridge.exits import Exit
 from hil_bridge.launcher import write_config
 from hil_bridge.records import load_record
 from hil_bridge.runtime import ControllerCore, PlantCore, simulate
@@ -152,6 +153,67 @@ def test_averaged_and_switched_models_agree_at_low_frequency(tmp_path: Path) -> 
     assert va == pytest.approx(vs, rel=0.01)
     i_sw, i_av = sw["power"]["fundamental_peak_a"], av["power"]["fundamental_peak_a"]
     assert i_av == pytest.approx(i_sw, rel=0.02)
+
+
+# -- the compiled offline loop ----------------------------------------------------------------
+
+def _offline_files(out: Path, name: str, python_loop: bool, monkeypatch: pytest.MonkeyPatch,
+                   *overrides: str) -> tuple[bytes, bytes, dict]:
+    monkeypatch.setenv("HIL_PYTHON_LOOP", "1" if python_loop else "0")
+    cfg = config.load(CONFIGS / name, list(overrides))
+    out.mkdir(parents=True)
+    o = simulate(cfg, out)
+    node = json.loads((out / "offline.node.json").read_text())
+    node.pop("wall_s")
+    assert o.ticks == node["ticks"]
+    return (out / "plant.f64").read_bytes(), (out / "controller.f64").read_bytes(), node
+
+
+@pytest.mark.parametrize(("name", "overrides"), [
+    ("sapf-sc.toml", ()),                                               # PWM switching instants
+    ("sapf-sc.toml", ('command.signals.u.pwm_mode="average"',)),        # the averaged model
+    ("sapf-sc.toml", ('command.signals.u.output="ideal"',)),            # the duty as it is
+    ("sapf-sc.toml", ("command.signals.u.dead_time_s=2e-6", 'command.signals.u.alignment="edge"')),
+    ("sapf-hc.toml", ()),
+    ("sapf-smc.toml", ()),
+    ("sapf-none.toml", ()),
+    ("sapf-sc-polluted.toml", ()),
+    ("sapf-sc-load-step.toml", ("plant.load_step.on_s=0.06", "plant.load_step.off_s=0.1")),
+    ("sapf-sc-steps.toml", ("controller.dc_link.step_times_s=[0.06, 0.1]",)),
+])
+def test_the_compiled_offline_loop_records_what_the_python_loop_records(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, name: str, overrides: tuple[str, ...]) -> None:
+    """Bit for bit, with the same chain counters: the lane is a faster loop, not another model."""
+    short = ("run.duration_s=0.12", *overrides)
+    lane = _offline_files(tmp_path / "lane", name, False, monkeypatch, *short)
+    loop = _offline_files(tmp_path / "loop", name, True, monkeypatch, *short)
+    assert len(lane[0]) == 2400 * 19 * 8 and len(lane[1]) == 2400 * 18 * 8
+    assert lane == loop
+
+
+def test_the_compiled_offline_loop_is_only_used_for_chains_it_knows() -> None:
+    from controller_node.sapf_offline import lane
+    for name, expected in (("sapf-sc.toml", True), ("sapf-sc-ds1104.toml", False)):
+        cfg = config.load(CONFIGS / name)
+        assert (lane(PlantCore(cfg), ControllerCore(cfg)) is not None) == expected
+
+
+@pytest.mark.parametrize(("enable_s", "reason", "rows"), [
+    (0.0, "the control law's command is not finite at tick 0", 0),  # i_c NaN: u NaN
+    (0.04, "the plant diverged at tick 0", 1),                       # gates off: the plant's own state
+])
+def test_a_diverging_run_ends_alike_in_both_loops(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                  enable_s: float, reason: str, rows: int) -> None:
+    start = SapfPlant.initial_state
+    monkeypatch.setattr(SapfPlant, "initial_state",
+                        lambda self: [v if i != IC else math.nan for i, v in enumerate(start(self))])
+    args = ("run.duration_s=0.01", f"controller.gates.enable_s={enable_s}")
+    lane = _offline_files(tmp_path / "lane", "sapf-sc.toml", False, monkeypatch, *args)
+    loop = _offline_files(tmp_path / "loop", "sapf-sc.toml", True, monkeypatch, *args)
+    assert lane == loop
+    node = lane[2]
+    assert node["exit_code"] == Exit.DIVERGED and node["reason"].startswith(reason) and node["ticks"] == 0
+    assert len(lane[0]) == rows * 19 * 8
 
 
 # -- the controller ---------------------------------------------------------------------------

@@ -1,0 +1,244 @@
+"""The shunt filter's offline lane: plant, PWM unit and law in one compiled loop.
+
+``hil_bridge.runtime.simulate`` steps the plant, both boards' chains and the law from Python, once
+per tick: about 50 us a tick, so 2 s of the filter at 20 kHz took about 2 s. This lane runs the
+very kernels those classes call (:func:`plant_node.sapf.advance_state` and ``observe``,
+:func:`controller_node.sapf.control_step`) and the PWM unit's switching instants
+(:class:`hil_bridge.converters.Pwm`, written again here as kernels) from one compiled loop, and
+hands the record rows over in blocks. It serves the chains it knows: ideal measurements and links,
+``u`` through an ideal output or a PWM unit (switching or averaged), ``gate_enable`` ideal. For
+anything else (the DS1104 bench's ADCs and delays) :func:`lane` returns None and the Python loop
+runs. The records are the same bit for bit (``tests/test_sapf.py``).
+
+A topology the plant has not computed yet stops the loop at the tick that needs it: the tick's
+state is rolled back, Python computes the topology (``Topologies.add``) and the loop resumes there.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from controller_node.sapf import SapfController, SapfState, control_step
+from hil_bridge.chains import IDEAL
+from hil_bridge.compiled import kernel
+from hil_bridge.converters import Pwm
+from plant_node.sapf import IC, IS, VC, SapfPlant, advance_state, load_connected, observe
+
+BLOCK_TICKS = 10000
+"""Ticks per call of the compiled loop: the rows reach the record at least this often."""
+
+# How ``u`` reaches the H-bridge.
+U_IDEAL, U_AVERAGE, U_SWITCHING = 0, 1, 2
+# pwm parameters: counts per period, period, dead time, centre-aligned (1) or edge (0), unit range
+PWM_COUNTS, PWM_PERIOD, PWM_DEAD, PWM_CENTER, PWM_MIN, PWM_MAX = range(6)
+# What the compiled loop reports when it stops.
+DONE, NEEDS_TOPOLOGY, PLANT_DIVERGED, LAW_DIVERGED = range(4)
+
+
+@kernel
+def quantise(duty: float, counts: float) -> float:
+    """:meth:`Pwm.quantise`."""
+    d = min(max(duty, 0.0), 1.0)
+    return math.floor(d * counts + 0.5) / counts
+
+
+@kernel
+def pwm_level(duty: float, t: float, pwm: np.ndarray) -> int:
+    """:meth:`Pwm.level`."""
+    p = pwm[PWM_PERIOD]
+    on_time = quantise(duty, pwm[PWM_COUNTS]) * p
+    if on_time <= pwm[PWM_DEAD]:
+        return 0
+    phase = t - math.floor(t / p) * p
+    if pwm[PWM_CENTER] != 0.0:
+        return int((p - on_time) / 2.0 + pwm[PWM_DEAD] <= phase < (p + on_time) / 2.0)
+    return int(pwm[PWM_DEAD] <= phase < on_time)
+
+
+@kernel
+def pwm_segments(duty: float, start: int, substeps: int, h: float, pwm: np.ndarray, offsets: np.ndarray,
+                 values: np.ndarray) -> int:
+    """The high side's level over sub-steps ``start .. start + substeps - 1``, as
+    ``CommandIn.timeline`` cuts it: (offset, unit value) pairs, the first at offset 0, each edge
+    at the first sub-step at or after it. Returns how many pairs it wrote."""
+    high, low = pwm[PWM_MAX], pwm[PWM_MIN]
+    t0, t1 = start * h, (start + substeps) * h
+    offsets[0] = 0
+    values[0] = high if pwm_level(duty, t0, pwm) else low
+    n = 1
+    p, dead = pwm[PWM_PERIOD], pwm[PWM_DEAD]
+    on_time = quantise(duty, pwm[PWM_COUNTS]) * p
+    if on_time <= dead:
+        return n
+    k = math.floor(t0 / p)
+    while k * p < t1:
+        begin = k * p
+        if pwm[PWM_CENTER] != 0.0:
+            rise, fall = begin + (p - on_time) / 2.0, begin + (p + on_time) / 2.0
+        else:
+            rise, fall = begin, begin + on_time
+        for e in range(2):
+            t = rise + dead if e == 0 else fall
+            if t0 <= t < t1:
+                j = min(max(math.ceil(t / h - 1e-9) - start, 0), substeps - 1)
+                v = high if e == 0 else low
+                if j == offsets[n - 1]:
+                    values[n - 1] = v
+                else:
+                    offsets[n], values[n] = j, v
+                    n += 1
+        k += 1
+    return n
+
+
+@kernel
+def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.ndarray, extras: np.ndarray,
+              law: np.ndarray, ref: np.ndarray, rate: int, dt: float, substeps: int, h: float,
+              load_step: np.ndarray, slot: np.ndarray, p: np.ndarray, g: np.ndarray, source: np.ndarray,
+              w0: float, pcc: np.ndarray, u_path: int, pwm: np.ndarray, prows: np.ndarray, crows: np.ndarray,
+              counts: np.ndarray) -> tuple[int, int, int]:
+    """Ticks ``first .. last - 1`` of the offline loop, rows into ``prows`` / ``crows`` (row 0 is
+    tick ``first``). ``ref`` is (reference, then step time / value pairs). ``counts`` gathers the
+    PWM duties out of [0, 1] (``CommandOut.saturated``). Returns (the tick it stopped at, why
+    (``DONE`` ...), the flat index of the topology it needs or -1)."""
+    size_x = x.shape[0]
+    nxt, cur = np.empty(size_x), np.empty(size_x)
+    st_saved, window_saved = np.empty_like(st), np.empty_like(window)
+    offsets = np.zeros(substeps + 1, dtype=np.int64)
+    values = np.zeros(substeps + 1)
+    for k in range(first, last):
+        st_saved[:] = st
+        window_saved[:] = window
+        r, t = k - first, k / rate
+        saturated = False
+        # the plant's measurements (ideal chains: the law reads them as they are)
+        vs, v_pcc, i_l = observe(x, k * dt, source, w0, pcc)
+        v_ref = ref[0]
+        for i in range(1, ref.shape[0], 2):
+            if t >= ref[i] - 1e-12:
+                v_ref = ref[i + 1]
+        u, enable = control_step(st, window, law, vs, v_pcc, i_l, x[IC], x[VC], v_ref, t, extras)
+        if not math.isfinite(u + enable):
+            st[:] = st_saved
+            window[:] = window_saved
+            return k, LAW_DIVERGED, -1
+        crow = crows[r]
+        crow[0], crow[1], crow[2] = k, t, 0.0
+        crow[3], crow[4], crow[5], crow[6], crow[7], crow[8] = vs, v_pcc, x[IS], i_l, x[IC], x[VC]
+        crow[9], crow[10], crow[11] = v_ref, u, enable
+        crow[12:18] = extras
+        # u through the controller board's output and the plant board's input
+        n = 1
+        offsets[0] = 0
+        if u_path == U_IDEAL:
+            values[0] = u
+        else:
+            duty = (u - pwm[PWM_MIN]) / (pwm[PWM_MAX] - pwm[PWM_MIN])
+            saturated = not 0.0 <= duty <= 1.0
+            wire = quantise(duty, pwm[PWM_COUNTS])
+            if u_path == U_AVERAGE:
+                values[0] = pwm[PWM_MIN] + wire * (pwm[PWM_MAX] - pwm[PWM_MIN])
+            else:
+                n = pwm_segments(wire, k * substeps, substeps, h, pwm, offsets, values)
+        prow = prows[r]
+        prow[0], prow[1], prow[2], prow[3], prow[4] = k, t, 0.0, -1.0, 0.0
+        prow[5:5 + size_x] = x
+        prow[5 + size_x], prow[6 + size_x] = values[0], enable
+        prow[7 + size_x], prow[8 + size_x], prow[9 + size_x] = vs, v_pcc, i_l
+        # the plant through the tick, cut where u changes
+        load = load_connected(k * dt, load_step[0], load_step[1])
+        offsets[n] = substeps
+        cur[:] = x
+        for s in range(n):
+            missing = advance_state(cur, values[s], enable, (k * substeps + offsets[s]) * h, load,
+                                    offsets[s + 1] - offsets[s], slot, p, g, source, w0, nxt)
+            if missing >= 0:
+                st[:] = st_saved
+                window[:] = window_saved
+                return k, NEEDS_TOPOLOGY, missing
+            cur[:] = nxt
+        total = 0.0
+        for i in range(size_x):
+            total += cur[i]
+        if saturated:
+            counts[0] += 1
+        if not math.isfinite(total):
+            return k, PLANT_DIVERGED, -1
+        x[:] = cur
+    return last, DONE, -1
+
+
+def _pwm(pwm: Pwm, unit_min: float, unit_max: float) -> np.ndarray:
+    return np.array([pwm.period_counts, pwm.period_s, pwm.dead_time_s, float(pwm.alignment == "center"),
+                     unit_min, unit_max])
+
+
+class Lane:
+    """The compiled loop over one offline run; ``ticks`` counts the ticks completed."""
+
+    def __init__(self, plant_core: Any, ctrl_core: Any, u_path: int, pwm: np.ndarray) -> None:
+        self.plant_core, self.ctrl_core = plant_core, ctrl_core
+        self.model: SapfPlant = plant_core.model
+        self.law: SapfController = ctrl_core.law
+        self.u_path, self.pwm = u_path, pwm
+        self.ticks = 0
+
+    def run(self, n: int, write: Callable[[np.ndarray, np.ndarray], None]) -> None:
+        """Ticks 0 .. n - 1, each block of rows handed to ``write`` (plant rows, controller rows).
+
+        Raises ``Diverged`` (after writing the rows up to it), as the Python loop does."""
+        from hil_bridge.runtime import Diverged
+        cfg, m, law = self.plant_core.cfg, self.model, self.law
+        st: SapfState = self.ctrl_core.state
+        dc = law.dc
+        steps = (v for pair in zip(dc.step_times_s, dc.step_values_v) for v in pair)
+        ref = np.array([dc.reference_v, *steps])
+        load_step = np.array([m.load_step.on_s, m.load_step.off_s])
+        x = np.array(m.initial_state(), dtype=float)
+        top = m.topologies
+        counts = np.zeros(1, dtype=np.int64)
+        prows = np.empty((min(n, BLOCK_TICKS), len(self.plant_core.columns)))
+        crows = np.empty((min(n, BLOCK_TICKS), len(self.ctrl_core.columns)))
+        k = 0
+        while k < n:
+            first, last = k, min(n, k + BLOCK_TICKS)
+            while True:
+                k, why, missing = run_ticks(k, last, x, st.values, st.window, st.extras, law.params, ref,
+                                            cfg.run.control_rate_hz, cfg.dt_s, cfg.substeps, m.h, load_step,
+                                            top.slot, top.p, top.g, m.source_table, m.w0, m.pcc, self.u_path,
+                                            self.pwm, prows[k - first:], crows[k - first:], counts)
+                if why != NEEDS_TOPOLOGY:
+                    break
+                top.add(missing)
+            self.ticks = k
+            rows = k - first
+            self.ctrl_core.command_out.saturated += int(counts[0])
+            counts[0] = 0
+            inbox = self.plant_core.command_in.inbox.impairment
+            if not self.plant_core.command_in.ideal:
+                inbox.sent += rows + (why == PLANT_DIVERGED)  # the frames the Python loop would have queued
+            write(prows[:rows + (why == PLANT_DIVERGED)], crows[:rows + (why == PLANT_DIVERGED)])
+            t = k / cfg.run.control_rate_hz
+            if why == PLANT_DIVERGED:
+                raise Diverged(f"the plant diverged at tick {k} (t = {t:g} s): its state is no longer finite")
+            if why == LAW_DIVERGED:
+                raise Diverged(f"the control law's command is not finite at tick {k} (t = {t:g} s)")
+
+
+def lane(plant_core: Any, ctrl_core: Any) -> Lane | None:
+    """The compiled loop for this offline run, or None if its chains are not ones it knows."""
+    if not (isinstance(plant_core.model, SapfPlant) and isinstance(ctrl_core.law, SapfController)):
+        return None
+    if not (plant_core.measure_out.ideal and ctrl_core.measure_in.ideal and plant_core.cfg.link.down.ideal):
+        return None
+    u_spec, gate_spec = plant_core.command_in.specs
+    if gate_spec.output != IDEAL or u_spec.output not in (IDEAL, "pwm"):
+        return None
+    if u_spec.output == IDEAL:
+        return Lane(plant_core, ctrl_core, U_IDEAL, np.zeros(6))
+    pwm = _pwm(plant_core.command_in.pwms[0], u_spec.unit_min, u_spec.unit_max)
+    return Lane(plant_core, ctrl_core, U_SWITCHING if u_spec.pwm_mode == "switching" else U_AVERAGE, pwm)
