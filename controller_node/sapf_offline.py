@@ -1,14 +1,14 @@
 """The shunt filter's offline lane: plant, PWM unit and law in one compiled loop.
 
 ``hil_bridge.runtime.simulate`` steps the plant, both boards' chains and the law from Python, once
-per tick: about 50 us a tick, so 2 s of the filter at 20 kHz took about 2 s. This lane runs the
+per tick: about 30 us a tick, so 2 s of the filter at 20 kHz take about 1.2 s. This lane runs the
 very kernels those classes call (:func:`plant_node.sapf.advance_state` and ``observe``,
-:func:`controller_node.sapf.control_step`) and the PWM unit's switching instants
-(:class:`hil_bridge.converters.Pwm`, written again here as kernels) from one compiled loop, and
-hands the record rows over in blocks. It serves the chains it knows: ideal measurements and links,
-``u`` through an ideal output or a PWM unit (switching or averaged), ``gate_enable`` ideal. For
-anything else (the DS1104 bench's ADCs and delays) :func:`lane` returns None and the Python loop
-runs. The records are the same bit for bit (``tests/test_sapf.py``).
+:func:`controller_node.sapf.control_step`, the PWM unit's :func:`hil_bridge.converters.pwm_cut`)
+from one compiled loop, and hands the record rows over in blocks. It serves the chains it knows:
+ideal measurements and links, ``u`` through an ideal output or a PWM unit (switching or
+averaged), ``gate_enable`` ideal. For anything else (the DS1104 bench's ADCs and delays)
+:func:`lane` returns None and the Python loop runs. The records are the same bit for bit
+(``tests/test_sapf.py``).
 
 A topology the plant has not computed yet stops the loop at the tick that needs it: the tick's
 state is rolled back, Python computes the topology (``Topologies.add``) and the loop resumes there.
@@ -25,7 +25,7 @@ import numpy as np
 from controller_node.sapf import SapfController, SapfState, control_step
 from hil_bridge.chains import IDEAL
 from hil_bridge.compiled import kernel
-from hil_bridge.converters import Pwm
+from hil_bridge.converters import PWM_COUNTS, pwm_cut, pwm_quantise
 from plant_node.sapf import IC, IS, VC, SapfPlant, advance_state, load_connected, observe
 
 BLOCK_TICKS = 10000
@@ -33,77 +33,20 @@ BLOCK_TICKS = 10000
 
 # How ``u`` reaches the H-bridge.
 U_IDEAL, U_AVERAGE, U_SWITCHING = 0, 1, 2
-# pwm parameters: counts per period, period, dead time, centre-aligned (1) or edge (0), unit range
-PWM_COUNTS, PWM_PERIOD, PWM_DEAD, PWM_CENTER, PWM_MIN, PWM_MAX = range(6)
 # What the compiled loop reports when it stops.
 DONE, NEEDS_TOPOLOGY, PLANT_DIVERGED, LAW_DIVERGED = range(4)
-
-
-@kernel
-def quantise(duty: float, counts: float) -> float:
-    """:meth:`Pwm.quantise`."""
-    d = min(max(duty, 0.0), 1.0)
-    return math.floor(d * counts + 0.5) / counts
-
-
-@kernel
-def pwm_level(duty: float, t: float, pwm: np.ndarray) -> int:
-    """:meth:`Pwm.level`."""
-    p = pwm[PWM_PERIOD]
-    on_time = quantise(duty, pwm[PWM_COUNTS]) * p
-    if on_time <= pwm[PWM_DEAD]:
-        return 0
-    phase = t - math.floor(t / p) * p
-    if pwm[PWM_CENTER] != 0.0:
-        return int((p - on_time) / 2.0 + pwm[PWM_DEAD] <= phase < (p + on_time) / 2.0)
-    return int(pwm[PWM_DEAD] <= phase < on_time)
-
-
-@kernel
-def pwm_segments(duty: float, start: int, substeps: int, h: float, pwm: np.ndarray, offsets: np.ndarray,
-                 values: np.ndarray) -> int:
-    """The high side's level over sub-steps ``start .. start + substeps - 1``, as
-    ``CommandIn.timeline`` cuts it: (offset, unit value) pairs, the first at offset 0, each edge
-    at the first sub-step at or after it. Returns how many pairs it wrote."""
-    high, low = pwm[PWM_MAX], pwm[PWM_MIN]
-    t0, t1 = start * h, (start + substeps) * h
-    offsets[0] = 0
-    values[0] = high if pwm_level(duty, t0, pwm) else low
-    n = 1
-    p, dead = pwm[PWM_PERIOD], pwm[PWM_DEAD]
-    on_time = quantise(duty, pwm[PWM_COUNTS]) * p
-    if on_time <= dead:
-        return n
-    k = math.floor(t0 / p)
-    while k * p < t1:
-        begin = k * p
-        if pwm[PWM_CENTER] != 0.0:
-            rise, fall = begin + (p - on_time) / 2.0, begin + (p + on_time) / 2.0
-        else:
-            rise, fall = begin, begin + on_time
-        for e in range(2):
-            t = rise + dead if e == 0 else fall
-            if t0 <= t < t1:
-                j = min(max(math.ceil(t / h - 1e-9) - start, 0), substeps - 1)
-                v = high if e == 0 else low
-                if j == offsets[n - 1]:
-                    values[n - 1] = v
-                else:
-                    offsets[n], values[n] = j, v
-                    n += 1
-        k += 1
-    return n
 
 
 @kernel
 def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.ndarray, extras: np.ndarray,
               law: np.ndarray, ref: np.ndarray, rate: int, dt: float, substeps: int, h: float,
               load_step: np.ndarray, slot: np.ndarray, p: np.ndarray, g: np.ndarray, source: np.ndarray,
-              w0: float, pcc: np.ndarray, u_path: int, pwm: np.ndarray, prows: np.ndarray, crows: np.ndarray,
-              counts: np.ndarray) -> tuple[int, int, int]:
+              w0: float, pcc: np.ndarray, u_path: int, pwm: np.ndarray, low: float, high: float,
+              prows: np.ndarray, crows: np.ndarray, counts: np.ndarray) -> tuple[int, int, int]:
     """Ticks ``first .. last - 1`` of the offline loop, rows into ``prows`` / ``crows`` (row 0 is
-    tick ``first``). ``ref`` is (reference, then step time / value pairs). ``counts`` gathers the
-    PWM duties out of [0, 1] (``CommandOut.saturated``). Returns (the tick it stopped at, why
+    tick ``first``). ``ref`` is (reference, then step time / value pairs). ``pwm`` is the PWM
+    unit's ``Pwm.params``, ``low`` / ``high`` the command's range. ``counts`` gathers the PWM
+    duties out of [0, 1] (``CommandOut.saturated``). Returns (the tick it stopped at, why
     (``DONE`` ...), the flat index of the topology it needs or -1)."""
     size_x = x.shape[0]
     nxt, cur = np.empty(size_x), np.empty(size_x)
@@ -137,13 +80,15 @@ def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.n
         if u_path == U_IDEAL:
             values[0] = u
         else:
-            duty = (u - pwm[PWM_MIN]) / (pwm[PWM_MAX] - pwm[PWM_MIN])
+            duty = (u - low) / (high - low)
             saturated = not 0.0 <= duty <= 1.0
-            wire = quantise(duty, pwm[PWM_COUNTS])
+            wire = pwm_quantise(duty, pwm[PWM_COUNTS])
             if u_path == U_AVERAGE:
-                values[0] = pwm[PWM_MIN] + wire * (pwm[PWM_MAX] - pwm[PWM_MIN])
+                values[0] = low + wire * (high - low)
             else:
-                n = pwm_segments(wire, k * substeps, substeps, h, pwm, offsets, values)
+                start = k * substeps
+                n = pwm_cut(wire, start, start + substeps, start, substeps, h, pwm, low, high,
+                            offsets, values, 0)
         prow = prows[r]
         prow[0], prow[1], prow[2], prow[3], prow[4] = k, t, 0.0, -1.0, 0.0
         prow[5:5 + size_x] = x
@@ -172,19 +117,18 @@ def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.n
     return last, DONE, -1
 
 
-def _pwm(pwm: Pwm, unit_min: float, unit_max: float) -> np.ndarray:
-    return np.array([pwm.period_counts, pwm.period_s, pwm.dead_time_s, float(pwm.alignment == "center"),
-                     unit_min, unit_max])
-
-
 class Lane:
     """The compiled loop over one offline run; ``ticks`` counts the ticks completed."""
 
-    def __init__(self, plant_core: Any, ctrl_core: Any, u_path: int, pwm: np.ndarray) -> None:
+    def __init__(self, plant_core: Any, ctrl_core: Any, u_path: int) -> None:
         self.plant_core, self.ctrl_core = plant_core, ctrl_core
         self.model: SapfPlant = plant_core.model
         self.law: SapfController = ctrl_core.law
-        self.u_path, self.pwm = u_path, pwm
+        self.u_path = u_path
+        pwm = plant_core.command_in.pwms[0]
+        self.pwm = np.zeros(4) if pwm is None else pwm.params
+        spec = plant_core.command_in.specs[0]
+        self.range = (spec.unit_min, spec.unit_max)
         self.ticks = 0
 
     def run(self, n: int, write: Callable[[np.ndarray, np.ndarray], None]) -> None:
@@ -207,10 +151,10 @@ class Lane:
         while k < n:
             first, last = k, min(n, k + BLOCK_TICKS)
             while True:
-                k, why, missing = run_ticks(k, last, x, st.values, st.window, st.extras, law.params, ref,
-                                            cfg.run.control_rate_hz, cfg.dt_s, cfg.substeps, m.h, load_step,
-                                            top.slot, top.p, top.g, m.source_table, m.w0, m.pcc, self.u_path,
-                                            self.pwm, prows[k - first:], crows[k - first:], counts)
+                k, why, missing = run_ticks(
+                    k, last, x, st.values, st.window, st.extras, law.params, ref, cfg.run.control_rate_hz,
+                    cfg.dt_s, cfg.substeps, m.h, load_step, top.slot, top.p, top.g, m.source_table, m.w0,
+                    m.pcc, self.u_path, self.pwm, *self.range, prows[k - first:], crows[k - first:], counts)
                 if why != NEEDS_TOPOLOGY:
                     break
                 top.add(missing)
@@ -239,6 +183,5 @@ def lane(plant_core: Any, ctrl_core: Any) -> Lane | None:
     if gate_spec.output != IDEAL or u_spec.output not in (IDEAL, "pwm"):
         return None
     if u_spec.output == IDEAL:
-        return Lane(plant_core, ctrl_core, U_IDEAL, np.zeros(6))
-    pwm = _pwm(plant_core.command_in.pwms[0], u_spec.unit_min, u_spec.unit_max)
-    return Lane(plant_core, ctrl_core, U_SWITCHING if u_spec.pwm_mode == "switching" else U_AVERAGE, pwm)
+        return Lane(plant_core, ctrl_core, U_IDEAL)
+    return Lane(plant_core, ctrl_core, U_SWITCHING if u_spec.pwm_mode == "switching" else U_AVERAGE)

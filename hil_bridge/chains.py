@@ -20,7 +20,6 @@ run equals the offline run. Saturations and the impairments' realised statistics
 from __future__ import annotations
 
 import heapq
-import math
 import tomllib
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -40,6 +39,7 @@ from hil_bridge.converters import (
     PwmSpec,
     Sensor,
     SensorSpec,
+    pwm_cut,
 )
 from hil_bridge.impair import Impairment, ImpairmentSpec
 
@@ -271,6 +271,8 @@ class CommandIn:
         self.bank = ConverterBank(self.adcs, post=[(1.0 / s.volts_per_unit, s.offset_v) for s in specs])
         self._switching = [s.output == "pwm" and s.pwm_mode == "switching" for s in specs]
         self.direct = not any(self._switching) and not any(self.esc_period)
+        room = substeps + 2 * len(specs) + 4  # every sub-step an edge, plus each frame's first level
+        self._cut = np.zeros(room, dtype=np.int64), np.zeros(room)
         self.wire: Sequence[float] | None = None  # the frame in force at the end of the last tick
         self.u = list(initial)
         self.missing = 0
@@ -309,15 +311,14 @@ class CommandIn:
                         out.append((j, self._read(i, w[i])))
             return out
         if pwm is not None and s.pwm_mode == "switching":
-            out = []
-            for n, (off, w) in enumerate(wires):
-                end = wires[n + 1][0] if n + 1 < len(wires) else self.substeps
-                # the level where a new duty takes over (a duty of 0 or 1 has no edges at all)
-                out.append((off, s.unit_max if pwm.level(w[i], (start + off) * self.h) else s.unit_min))
-                for t, state in pwm.edges(w[i], (start + off) * self.h, (start + end) * self.h):
-                    j = min(max(math.ceil(t / self.h - 1e-9) - start, 0), self.substeps - 1)
-                    out.append((j, s.unit_max if state else s.unit_min))
-            return out
+            offsets, values = self._cut
+            n = 0
+            for m, (off, w) in enumerate(wires):
+                end = wires[m + 1][0] if m + 1 < len(wires) else self.substeps
+                # from the level where a new duty takes over, each edge at its sub-step
+                n = pwm_cut(w[i], start + off, start + end, start, self.substeps, self.h, pwm.params,
+                            s.unit_min, s.unit_max, offsets, values, n)
+            return list(zip(offsets[:n].tolist(), values[:n].tolist()))
         return [(off, self._read(i, w[i])) for off, w in wires]
 
     def timeline(self, tick: int) -> list[tuple[int, list[float]]]:

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hil_bridge.compiled import kernel
+
 CONVERTER_BITS = {"min": 1, "max": 32}
 
 
@@ -158,12 +160,92 @@ class PwmSpec:
     channels: int = field(default=0, metadata={"min": 0})
 
 
+# A PWM unit's parameters as its kernels take them (``Pwm.params``).
+PWM_COUNTS, PWM_PERIOD, PWM_DEAD, PWM_CENTER = range(4)
+
+
+@kernel
+def pwm_quantise(duty: float, counts: float) -> float:
+    """The duty the counter can express closest to ``duty`` (clipped to [0, 1])."""
+    d = min(max(duty, 0.0), 1.0)
+    return math.floor(d * counts + 0.5) / counts
+
+
+@kernel
+def pwm_level(duty: float, t: float, pwm: np.ndarray) -> int:
+    """The high side's state (1 on, 0 off) at time ``t`` for a duty held since the last edge."""
+    p, dead = pwm[PWM_PERIOD], pwm[PWM_DEAD]
+    on_time = pwm_quantise(duty, pwm[PWM_COUNTS]) * p
+    if on_time <= dead:
+        return 0
+    phase = t - math.floor(t / p) * p
+    if pwm[PWM_CENTER] != 0.0:
+        return int((p - on_time) / 2.0 + dead <= phase < (p + on_time) / 2.0)
+    return int(dead <= phase < on_time)
+
+
+@kernel
+def pwm_edges(duty: float, t0: float, t1: float, pwm: np.ndarray, times: np.ndarray,
+              states: np.ndarray) -> int:
+    """The high side's switching instants in [t0, t1) into ``times`` / ``states`` (1 on, 0 off),
+    which must hold 2 (whole periods + 2) of them; returns how many. The dead time delays each
+    turn-on edge; the complementary low side (not returned) turns on ``dead`` after each turn-off."""
+    p, dead = pwm[PWM_PERIOD], pwm[PWM_DEAD]
+    on_time = pwm_quantise(duty, pwm[PWM_COUNTS]) * p
+    n = 0
+    if on_time <= dead:
+        return n
+    k = math.floor(t0 / p)
+    while k * p < t1:
+        start = k * p
+        if pwm[PWM_CENTER] != 0.0:
+            rise, fall = start + (p - on_time) / 2.0, start + (p + on_time) / 2.0
+        else:
+            rise, fall = start, start + on_time
+        for e in range(2):
+            t = rise + dead if e == 0 else fall
+            if t0 <= t < t1:
+                times[n], states[n] = t, 1 - e
+                n += 1
+        k += 1
+    return n
+
+
+@kernel
+def pwm_cut(duty: float, first: int, stop: int, start: int, substeps: int, h: float, pwm: np.ndarray,
+            low: float, high: float, offsets: np.ndarray, values: np.ndarray, n: int) -> int:
+    """The switched output over sub-steps ``first .. stop - 1`` of the tick that begins at
+    sub-step ``start``, appended to (``offsets``, ``values``) from entry ``n``: the level at
+    ``first``, then each edge at the first sub-step at or after it (within the tick), an entry at
+    the offset of the one before replacing it. ``low`` / ``high``: the output's two values.
+    Returns the new number of entries."""
+    t0, t1 = first * h, stop * h
+    level = high if pwm_level(duty, t0, pwm) else low
+    if n > 0 and offsets[n - 1] == first - start:
+        values[n - 1] = level
+    else:
+        offsets[n], values[n] = first - start, level
+        n += 1
+    room = 2 * (int((t1 - t0) / pwm[PWM_PERIOD]) + 2)
+    times, states = np.empty(room), np.empty(room, dtype=np.int64)
+    for e in range(pwm_edges(duty, t0, t1, pwm, times, states)):
+        j = min(max(math.ceil(times[e] / h - 1e-9) - start, 0), substeps - 1)
+        v = high if states[e] else low
+        if offsets[n - 1] == j:
+            values[n - 1] = v
+        else:
+            offsets[n], values[n] = j, v
+            n += 1
+    return n
+
+
 class Pwm:
     """A PWM unit: duty quantised to whole counter ticks; switching instants with dead time.
 
     ``duty`` is in [0, 1], the fraction of the carrier period the high-side switch is on.
     Edge-aligned: on at the start of each period. Centre-aligned: on-time centred in the period.
-    Dead time delays each turn-on edge of the complementary pair by ``dead_time_s``.
+    Dead time delays each turn-on edge of the complementary pair by ``dead_time_s``. The work is
+    done by the kernels above, which compiled loops call directly with :attr:`params`.
     """
 
     def __init__(self, spec: PwmSpec, carrier_hz: float, dead_time_s: float = 0.0,
@@ -174,47 +256,23 @@ class Pwm:
         self.dead_time_s, self.alignment = dead_time_s, alignment
         self.period_counts = round(spec.clock_hz / carrier_hz)
         self.period_s = self.period_counts / spec.clock_hz
+        self.params = np.array([self.period_counts, self.period_s, dead_time_s, float(alignment == "center")])
+        """(counts per period, period, dead time, centre-aligned), indexed by ``PWM_COUNTS`` ..."""
 
     def quantise(self, duty: float) -> float:
         """The duty the counter can express closest to ``duty`` (clipped to [0, 1])."""
-        d = min(max(duty, 0.0), 1.0)
-        return math.floor(d * self.period_counts + 0.5) / self.period_counts
+        return pwm_quantise(duty, self.period_counts)
 
     def level(self, duty: float, t: float) -> int:
         """The high side's state (1 on, 0 off) at time ``t`` for a duty held since the last edge."""
-        d = self.quantise(duty)
-        p = self.period_s
-        on_time = d * p
-        if on_time <= self.dead_time_s:
-            return 0
-        phase = t - math.floor(t / p) * p
-        if self.alignment == "center":
-            return int((p - on_time) / 2.0 + self.dead_time_s <= phase < (p + on_time) / 2.0)
-        return int(self.dead_time_s <= phase < on_time)
+        return pwm_level(duty, t, self.params)
 
     def edges(self, duty: float, t0: float, t1: float) -> list[tuple[float, int]]:
-        """Switching instants of the high side in [t0, t1): (time, state 1 on / 0 off).
-
-        The dead time delays each turn-on edge; the complementary low side (not returned) turns
-        on ``dead_time_s`` after each turn-off.
-        """
-        d = self.quantise(duty)
-        p = self.period_s
-        on_time = d * p
-        out: list[tuple[float, int]] = []
-        k = math.floor(t0 / p)
-        while k * p < t1:
-            start = k * p
-            if self.alignment == "center":
-                rise, fall = start + (p - on_time) / 2.0, start + (p + on_time) / 2.0
-            else:
-                rise, fall = start, start + on_time
-            if on_time > self.dead_time_s:
-                for t, s in ((rise + self.dead_time_s, 1), (fall, 0)):
-                    if t0 <= t < t1:
-                        out.append((t, s))
-            k += 1
-        return out
+        """Switching instants of the high side in [t0, t1): (time, state 1 on / 0 off)."""
+        room = 2 * (int((t1 - t0) / self.period_s) + 2)
+        times, states = np.empty(room), np.empty(room, dtype=np.int64)
+        n = pwm_edges(duty, t0, t1, self.params, times, states)
+        return list(zip(times[:n].tolist(), states[:n].tolist()))
 
 
 @dataclass(frozen=True)
