@@ -122,14 +122,22 @@ STATE_SIZE = 15
 # The law's parameters, in the order of ``SapfController.params``.
 (P_H, P_W0, P_SOGI_K, P_PLL_WN, P_PLL_ZETA, P_KP, P_KI, P_LIMIT, P_HALF_CYCLE, P_ENABLE_S, P_KIND, P_BAND,
  P_LF, P_RF, P_LAMBDA, P_T, P_K_SMC, P_BOUNDARY) = range(18)
-KINDS = {"none": 0, "hysteresis": 1, "smc": 2, "sc": 3}
+KIND_NONE, KIND_HYSTERESIS, KIND_SMC, KIND_SC = range(4)
+KINDS = {"none": KIND_NONE, "hysteresis": KIND_HYSTERESIS, "smc": KIND_SMC, "sc": KIND_SC}
+"""``[controller.current].kind`` as ``params[P_KIND]``."""
+
+
+def _initial_values() -> np.ndarray:
+    v = np.zeros(STATE_SIZE)
+    v[IC_REF_LAST], v[U_LAST] = math.nan, 1.0
+    return v
 
 
 @dataclass
 class SapfState:
     """The controller's state, updated in place by each step (one object per run)."""
 
-    values: np.ndarray = field(default_factory=lambda: _initial_values())
+    values: np.ndarray = field(default_factory=_initial_values)
     """The state vector, indexed by ``V1`` .. ``U_LAST``."""
     window: np.ndarray = field(default_factory=lambda: np.zeros(1))
     """The last half-cycle of Vc samples (a ring, ``values[VC_NEXT]`` the oldest)."""
@@ -139,12 +147,6 @@ class SapfState:
     @property
     def theta(self) -> float:
         return float(self.values[THETA])
-
-
-def _initial_values() -> np.ndarray:
-    v = np.zeros(STATE_SIZE)
-    v[IC_REF_LAST], v[U_LAST] = math.nan, 1.0
-    return v
 
 
 @kernel
@@ -234,9 +236,6 @@ def control_step(st: np.ndarray, window: np.ndarray, par: np.ndarray, v_s: float
     if -1.0 <= d <= 1.0:
         st[E_I] = integral  # integrate only while unsaturated (anti-windup)
     return min(max(d, -1.0), 1.0), 1.0
-
-
-KIND_NONE, KIND_HYSTERESIS, KIND_SMC, KIND_SC = 0, 1, 2, 3
 
 
 class SapfController:

@@ -152,23 +152,30 @@ def plant_cost_us(n: int) -> float:
     return timeit.timeit(lambda: core.model.advance(x, u, 3), number=n) / n / cfg.substeps * 1e6
 
 
-def filter_runs(sim_s: float) -> tuple[float, float, float]:
-    """(offline wall s, lockstep wall s, a bare ping-pong's round trips /s) for ``sim_s`` of
-    the filter under SC: 20 kHz control, 1 us sub-steps, switching instants through the PWM unit."""
+def filter_runs(sim_s: float) -> tuple[float, float, float, float]:
+    """(offline wall s through the compiled loop, the same through the Python loop, lockstep
+    wall s, a bare ping-pong's round trips /s) for ``sim_s`` of the filter under SC: 20 kHz
+    control, 1 us sub-steps, switching instants through the PWM unit."""
     import json
 
     from hil_bridge.launcher import write_config
     from hil_bridge.runtime import simulate
     cfg = config.load(CONFIG.with_name("sapf-sc.toml"), [f"run.duration_s={sim_s}"])
-    with tempfile.TemporaryDirectory() as tmp:
-        write_config(cfg, Path(tmp))
-        offline = simulate(cfg, Path(tmp)).wall_s
+    offline = []
+    for python_loop in ("0", "1"):
+        os.environ["HIL_PYTHON_LOOP"] = python_loop
+        try:
+            with tempfile.TemporaryDirectory() as tmp:
+                write_config(cfg, Path(tmp))
+                offline.append(simulate(cfg, Path(tmp)).wall_s)
+        finally:
+            del os.environ["HIL_PYTHON_LOOP"]
     with tempfile.TemporaryDirectory() as tmp:
         if launch(cfg, Path(tmp), verbose=False) != 0:
             raise RuntimeError("the filter's lockstep benchmark run failed")
         lockstep = float(json.loads((Path(tmp) / "summary.json").read_text())["wall_s"])
     cpu = sorted(os.sched_getaffinity(0))[-1]
-    return offline, lockstep, pingpong(cpu, cpu, 5000)
+    return offline[0], offline[1], lockstep, pingpong(cpu, cpu, 5000)
 
 
 def main(quick: bool = False) -> int:
@@ -225,13 +232,13 @@ def main(quick: bool = False) -> int:
     print(f"   {cost:.2f} us per sub-step = {cost * pp / 1e6:.3f} round trips ({1e6 / pp:.1f} us each)")
 
     f_s = 0.2 if quick else 2.0
-    offline, lockstep, pp = filter_runs(f_s)
+    lane, loop, lockstep, pp = filter_runs(f_s)
     print(f"\n6. the shunt active filter (SC), {f_s:g} s at 20 kHz control and 1 us sub-steps, against "
           "real time")
-    print(f"   offline {offline:.2f} s ({f_s / offline:.2f}x real time); "
-          f"two-process lockstep {lockstep:.2f} s "
-          f"({f_s / lockstep:.2f}x real time; {f_s * 20000 / lockstep:.0f} ticks/s against a bare "
-          f"ping-pong's {pp:.0f} round trips/s)")
+    print(f"   offline {lane:.2f} s ({f_s / lane:.1f}x real time) in the compiled loop, against {loop:.2f} s "
+          f"in the Python loop ({loop / lane:.1f} times slower)")
+    print(f"   two-process lockstep {lockstep:.2f} s ({f_s / lockstep:.2f}x real time; "
+          f"{f_s * 20000 / lockstep:.0f} ticks/s against a bare ping-pong's {pp:.0f} round trips/s)")
     return 0
 
 
