@@ -209,14 +209,15 @@ def simulate(cfg: Config, out_dir: Path) -> Outcome:
                 lane.run(cfg.run.ticks, write)
             finally:
                 out.ticks = lane.ticks
-        for k in range(0 if lane is None else cfg.run.ticks, cfg.run.ticks):
-            wire_u, crow = ctrl.step(k, plant.outbound(x, k))
-            crec.write(crow)
-            plant.inbound(k, wire_u)
-            timeline = plant.timeline(k)
-            prec.write(plant.row(k, x, timeline[0][1], rtt_ns=-1))  # -1: no link, nothing measured
-            x = plant.advance(x, timeline, k)
-            out.ticks = k + 1
+        else:
+            for k in range(cfg.run.ticks):
+                wire_u, crow = ctrl.step(k, plant.outbound(x, k))
+                crec.write(crow)
+                plant.inbound(k, wire_u)
+                timeline = plant.timeline(k)
+                prec.write(plant.row(k, x, timeline[0][1], rtt_ns=-1))  # -1: no link, nothing measured
+                x = plant.advance(x, timeline, k)
+                out.ticks = k + 1
     except Diverged as exc:
         out.code, out.reason = exc.exit_code, str(exc)
     finally:

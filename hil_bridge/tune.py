@@ -108,35 +108,34 @@ def run_cost(cfg: Config, tune: TuneSection) -> float:
     plant, ctrl = PlantCore(cfg), ControllerCore(cfg)
     n = cfg.run.ticks
     n_in, n_ref, n_out = len(ctrl.law.inputs), len(ctrl.law.references), len(ctrl.law.outputs)
-    lane = offline_lane(plant, ctrl)
-    if lane is not None:  # the law's compiled loop: the same rows as the loop below
-        blocks: list[tuple[np.ndarray, np.ndarray]] = []
-        try:
-            lane.run(n, lambda p, c: blocks.append((p.copy(), c.copy())))
-        except Diverged:
-            return DIVERGED_COST
-        prows, crows = (np.concatenate([b[i] for b in blocks]) for i in (0, 1))
-        first_state = len(PLANT_TIMING) + 2
-        law_cols = crows[:, 3 + n_in:]
-        return flight_cost(cfg, tune, prows[:, first_state:first_state + len(plant.model.state)],
-                           np.hstack([law_cols[:, :n_ref], law_cols[:, n_ref + n_out:]]),
-                           law_cols[:, n_ref:n_ref + n_out])
     states = np.empty((n, len(plant.model.state)))
-    refs = np.empty((n, n_ref + len(ctrl.extras)))
-    commands = np.empty((n, n_out))
-    x = plant.model.initial_state()
+    rows = np.empty((n, len(ctrl.columns)))  # the law's record rows
+    lane = offline_lane(plant, ctrl)
     try:
-        for k in range(n):
-            wire_u, row = ctrl.step(k, plant.outbound(x, k))
-            plant.inbound(k, wire_u)
-            timeline = plant.timeline(k)
-            states[k] = x
-            refs[k] = row[3 + n_in:3 + n_in + n_ref] + row[3 + n_in + n_ref + n_out:]
-            commands[k] = row[3 + n_in + n_ref:3 + n_in + n_ref + n_out]
-            x = plant.advance(x, timeline, k)
+        if lane is not None:  # the law's compiled loop: the same rows as the loop below
+            first = len(PLANT_TIMING) + 2  # the plant record's first state column
+            done = [0]
+
+            def keep(prows: np.ndarray, crows: np.ndarray) -> None:
+                k = done[0]
+                states[k:k + len(prows)] = prows[:, first:first + states.shape[1]]
+                rows[k:k + len(crows)] = crows
+                done[0] += len(crows)
+
+            lane.run(n, keep)
+        else:
+            x = plant.model.initial_state()
+            for k in range(n):
+                wire_u, rows[k] = ctrl.step(k, plant.outbound(x, k))
+                plant.inbound(k, wire_u)
+                timeline = plant.timeline(k)
+                states[k] = x
+                x = plant.advance(x, timeline, k)
     except Diverged:
         return DIVERGED_COST
-    return flight_cost(cfg, tune, states, refs, commands)
+    law = rows[:, 3 + n_in:]  # after tick, t_s, compute_ns and the inputs
+    return flight_cost(cfg, tune, states, np.hstack([law[:, :n_ref], law[:, n_ref + n_out:]]),
+                       law[:, n_ref:n_ref + n_out])
 
 
 def flight_cost(cfg: Config, tune: TuneSection, states: np.ndarray, refs: np.ndarray,

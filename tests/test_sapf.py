@@ -214,6 +214,11 @@ def test_a_diverging_run_ends_alike_in_both_loops(tmp_path: Path, monkeypatch: p
     node = lane[2]
     assert node["exit_code"] == Exit.DIVERGED and node["reason"].startswith(reason) and node["ticks"] == 0
     assert len(lane[0]) == rows * 19 * 8
+    from hil_bridge.tune import DIVERGED_COST, run_cost
+    cfg = config.load(CONFIGS / "sapf-sc.toml", list(args))
+    for python_loop in ("0", "1"):
+        monkeypatch.setenv("HIL_PYTHON_LOOP", python_loop)
+        assert run_cost(cfg, cfg.tune) == DIVERGED_COST
 
 
 # -- the controller ---------------------------------------------------------------------------
