@@ -169,8 +169,9 @@ def parser() -> argparse.ArgumentParser:
     for role in ("plant", "controller"):
         p = sub.add_parser(role, help=f"run the {role} node alone (two machines, or a foreign peer)")
         _with_config(p)
-        p.add_argument("--endpoint", help="ZeroMQ endpoint (overrides link.endpoint); the plant binds it, "
-                       "the controller connects to it, e.g. tcp://0.0.0.0:5555 / tcp://plant-host:5555")
+        p.add_argument("--endpoint", help="endpoint (overrides link.endpoint); the plant binds it, the "
+                       "controller connects to it, e.g. tcp://0.0.0.0:5555 / tcp://plant-host:5555 "
+                       "(ZeroMQ), unix:///tmp/bench.unix (transport unix), tcp:0.0.0.0:4560 (MAVLink)")
         p.add_argument("--out", help="folder for this node's record")
         p.add_argument("--cpu", type=int, help=f"pin to this CPU (overrides {role}.cpu)")
         p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)

@@ -58,16 +58,23 @@ class RunSection:
 
 @dataclass(frozen=True)
 class LinkSection:
-    transport: str = field(default="zmq", metadata={"choices": ("zmq", "mavlink")})
-    """``zmq``: our frames; ``mavlink``: PX4's simulator interface (the plant listens on TCP)."""
+    transport: str = field(default="zmq", metadata={"choices": ("zmq", "unix", "mavlink")})
+    """``zmq``: our frames over ZeroMQ (one machine or two); ``unix``: our frames over a
+    Unix-domain socket (one machine, the fastest exchange); ``mavlink``: PX4's simulator
+    interface (the plant listens on TCP)."""
     endpoint: str = "auto"
-    """ZeroMQ endpoint the plant binds and the controller connects to; ``auto`` picks a private
-    ``ipc://`` path per run (for ``hil run``) or ``ipc:///tmp/hil-<run.name>.sock`` (one node)."""
+    """The endpoint the plant binds and the controller connects to; ``auto`` picks a private path
+    per run (for ``hil run``), or ``ipc:///tmp/hil-<run.name>.sock`` (``unix://`` and ``.unix``
+    for transport unix) for one node."""
     timeout_s: float = field(default=2.0, metadata={"min_exclusive": 0.0})
     """A peer silent for this long is lost."""
     connect_timeout_s: float = field(default=15.0, metadata={"min_exclusive": 0.0})
     """How long to wait for the peer at start-up (the other machine may start later)."""
     heartbeat_s: float = field(default=0.2, metadata={"min_exclusive": 0.0})
+    busy_poll: bool = False
+    """``unix`` only: wait for the peer's frames by spinning on the socket instead of sleeping in
+    the kernel. Each node then keeps a CPU busy, so it needs one of its own (``run.placement =
+    "split"``); in exchange the wake-up latency is gone."""
     signing_key_file: str = ""
     """``mavlink`` only: sign the link with MAVLink 2 signing, the secret read from this file
     (64 hex digits; both ends need the same key). Empty: unsigned, as PX4's simulator link is."""
@@ -155,9 +162,9 @@ class ControllerSection(NodeSection):
 
 
 # Keys that belong to one node's machine and may differ between the two ends of a link.
-LOCAL_KEYS = frozenset({"board.warn_channels", "link.endpoint", "link.signing_key_file", "plant.cpu",
-                        "plant.rt_priority", "controller.cpu", "controller.rt_priority", "run.out_dir",
-                        "run.placement"})
+LOCAL_KEYS = frozenset({"board.warn_channels", "link.busy_poll", "link.endpoint", "link.signing_key_file",
+                        "plant.cpu", "plant.rt_priority", "controller.cpu", "controller.rt_priority",
+                        "run.out_dir", "run.placement"})
 
 
 @dataclass(frozen=True)
@@ -382,6 +389,17 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         except EndpointError:
             raise ConfigError(src, "link.endpoint",
                               f"expected auto, {GRAMMAR}; got {link.endpoint!r}") from None
+    if link.transport == "unix" and link.endpoint != "auto" and not (
+            link.endpoint.startswith("unix://") and len(link.endpoint) > len("unix://")):
+        raise ConfigError(src, "link.endpoint", f"expected auto or unix://PATH for transport = \"unix\", "
+                          f"got {link.endpoint!r}")
+    if link.busy_poll:
+        if link.transport != "unix":
+            raise ConfigError(src, "link.busy_poll", "expected false: busy polling is for transport = "
+                              f"\"unix\" (this link is {link.transport!r})")
+        if run.placement == "same-cpu":
+            raise ConfigError(src, "link.busy_poll", "expected false with run.placement = \"same-cpu\": "
+                              "two spinning nodes on one CPU starve each other (use placement \"split\")")
     if link.signing_key_file:
         if link.transport != "mavlink":
             raise ConfigError(src, "link.signing_key_file", "expected no key: signing is for transport = "

@@ -64,12 +64,13 @@ def auto_endpoint(cfg: Config, private: bool) -> str:
         with socket.socket() as probe:
             probe.bind(("127.0.0.1", 0))
             return f"tcp:127.0.0.1:{probe.getsockname()[1]}"
+    scheme, suffix = ("unix://", ".unix") if cfg.link.transport == "unix" else ("ipc://", ".sock")
     if private:
-        fd, path = tempfile.mkstemp(prefix="hil-", suffix=".sock")
+        fd, path = tempfile.mkstemp(prefix="hil-", suffix=suffix)
         os.close(fd)
         os.unlink(path)
-        return f"ipc://{path}"
-    return f"ipc:///tmp/hil-{cfg.run.name}.sock"
+        return f"{scheme}{path}"
+    return f"{scheme}/tmp/hil-{cfg.run.name}{suffix}"
 
 
 def placement(cfg: Config) -> dict[str, int]:
@@ -160,7 +161,7 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        private = endpoint[len("ipc://"):] if cfg.link.endpoint == "auto" else ""
+        private = endpoint.partition("://")[2] if cfg.link.endpoint == "auto" else ""
         if private and os.path.exists(private):
             os.unlink(private)
 

@@ -55,8 +55,9 @@ class Interrupted(LinkError):
 def ensure_endpoint_free(endpoint: str) -> None:
     """Refuse an endpoint another live process listens on.
 
-    An ``ipc://`` path is probed with a connect, since libzmq would silently take it over; a
-    ``tcp://`` address is tried with a bind of a plain socket.
+    An ``ipc://`` or ``unix://`` path is probed with a connect, since libzmq (or our unlink of a
+    stale file) would silently take it over; a ``tcp://`` address is tried with a bind of a plain
+    socket.
     """
     if endpoint.startswith("tcp://"):
         host, _, port = endpoint[len("tcp://"):].rpartition(":")
@@ -71,12 +72,14 @@ def ensure_endpoint_free(endpoint: str) -> None:
             except OSError as exc:
                 raise EndpointError(f"endpoint {endpoint} cannot be bound: {exc.strerror}") from None
         return
-    if not endpoint.startswith("ipc://"):
+    scheme = next((p for p in ("ipc://", "unix://") if endpoint.startswith(p)), None)
+    if scheme is None:
         return
-    path = endpoint[len("ipc://"):]
+    path = endpoint[len(scheme):]
     if not os.path.exists(path):
         return
-    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    # libzmq's ipc:// listens on a stream socket, the unix transport on a packet socket
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM if scheme == "ipc://" else socket.SOCK_SEQPACKET)
     try:
         probe.connect(path)
     except OSError:
@@ -111,6 +114,12 @@ class Link:
         """The plant's ROUTER: the identity of the controller it shook hands with."""
         self.joined = False
         """True once the handshake is done (from then on, heartbeats when idle)."""
+        self._open(endpoint)
+        self.last_rx_ns = time.monotonic_ns()
+        self.last_tx_ns = self.last_rx_ns
+
+    def _open(self, endpoint: str) -> None:
+        role, cfg = self.role, self.cfg
         self.ctx = zmq.Context()
         self.sock = self.ctx.socket(zmq.ROUTER if role == "plant" else zmq.DEALER)
         self.sock.setsockopt(zmq.LINGER, 500)
@@ -131,8 +140,6 @@ class Link:
             self.close(linger_ms=0)
             raise
         self._fd: int = int(self.sock.getsockopt(zmq.FD))
-        self.last_rx_ns = time.monotonic_ns()
-        self.last_tx_ns = self.last_rx_ns
 
     # -- sending ---------------------------------------------------------------------------
     def _send(self, payload: bytes) -> None:
@@ -317,3 +324,138 @@ class Link:
                 self.send_control("bye", reason=reason)
         self.sock.close(linger=linger_ms)
         self.ctx.term()
+
+
+UNIX_SCHEME = "unix://"
+
+
+class UnixLink(Link):
+    """The same link over a Unix-domain ``SOCK_SEQPACKET`` socket (``link.transport = "unix"``).
+
+    One machine only. libzmq hands every message to an I/O thread on each side, four thread
+    wake-ups per round trip; a Unix socket has none of them, and the kernel keeps each message
+    whole and in order. The plant listens on ``unix://PATH`` and accepts every connection: the one
+    that says hello first is the peer, anything from another is counted ``foreign``, as with
+    ZeroMQ's ROUTER. A peer that closes its end is lost at once (``PeerLost``), without waiting
+    for the timeout. With ``link.busy_poll`` a node spins on its socket instead of sleeping in
+    the kernel: no wake-up latency, at the price of a whole CPU per node.
+    """
+
+    def _open(self, endpoint: str) -> None:
+        if not endpoint.startswith(UNIX_SCHEME) or len(endpoint) == len(UNIX_SCHEME):
+            raise EndpointError(f"endpoint {endpoint}: expected {UNIX_SCHEME}PATH")
+        self.path = endpoint[len(UNIX_SCHEME):]
+        self.listener: socket.socket | None = None
+        self.conns: dict[bytes, socket.socket] = {}
+        """Open connections by identity (the plant's accepted ones; the controller's one, b"")."""
+        if self.role == "plant":
+            ensure_endpoint_free(endpoint)
+            listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            try:
+                if os.path.exists(self.path):
+                    os.unlink(self.path)  # a stale socket file (ensure_endpoint_free found no listener)
+                listener.bind(self.path)
+                listener.listen(8)
+            except OSError as exc:
+                listener.close()
+                raise EndpointError(f"cannot bind {endpoint}: {exc.strerror}") from None
+            listener.setblocking(False)
+            self.listener = listener
+
+    def _connection(self, connect: bool = True) -> socket.socket | None:
+        """The socket to the peer (the controller connects on first use, while the path exists)."""
+        if self.role == "plant":
+            return self.conns.get(self.peer) if self.peer is not None else None
+        conn = self.conns.get(b"")
+        if conn is None and connect:
+            conn = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            try:
+                conn.connect(self.path)
+            except OSError:  # the plant is not listening yet: the handshake keeps trying
+                conn.close()
+                return None
+            conn.setblocking(False)
+            self.conns[b""] = conn
+        return conn
+
+    def _send(self, payload: bytes) -> None:
+        conn = self._connection()
+        if conn is None:
+            return  # before the handshake: the hello is repeated every heartbeat
+        try:
+            conn.send(payload)
+        except BlockingIOError:
+            self.counters["send_full"] += 1  # the peer is not reading: drop, as ZeroMQ's ROUTER does
+        except OSError as exc:
+            raise PeerLost(f"the {self.peer_role} is gone: its connection closed ({exc.strerror})") from None
+        self.last_tx_ns = time.monotonic_ns()
+
+    def _recv_raw(self, deadline_ns: int | None) -> tuple[bytes, bytes] | None:
+        """One message (identity, payload) or None when this wait slice ends (a heartbeat
+        period at most, or ``deadline_ns``)."""
+        slice_ns = int(self.cfg.heartbeat_s * NS_PER_S)
+        end = time.monotonic_ns() + slice_ns if deadline_ns is None else min(deadline_ns, time.monotonic_ns()
+                                                                             + slice_ns)
+        if self.role == "controller" and self._connection() is None:
+            time.sleep(min(0.02, max(0.0, (end - time.monotonic_ns()) / NS_PER_S)))
+            return None
+        peer = self._connection()
+        if self.cfg.busy_poll and peer is not None:
+            while time.monotonic_ns() < end:
+                try:
+                    return self._take(self.peer or b"", peer)
+                except BlockingIOError:
+                    continue
+            return None
+        while True:
+            remaining = (end - time.monotonic_ns()) / NS_PER_S
+            if remaining <= 0:
+                return None
+            waiting = list(self.conns.values()) + ([self.listener] if self.listener is not None else [])
+            ready, _, _ = select.select(waiting, [], [], remaining)
+            for sock in ready:
+                if sock is self.listener:
+                    with contextlib.suppress(BlockingIOError):
+                        conn, _ = sock.accept()
+                        conn.setblocking(False)
+                        self.conns[str(conn.fileno()).encode()] = conn
+                    continue
+                ident = next(i for i, c in self.conns.items() if c is sock)
+                with contextlib.suppress(BlockingIOError):
+                    got = self._take(ident, sock)
+                    if got is not None:
+                        return got
+
+    def _take(self, ident: bytes, sock: socket.socket) -> tuple[bytes, bytes] | None:
+        """Read one message; a closed connection is forgotten, or the peer lost if it was the peer."""
+        try:
+            payload = sock.recv(MAX_FRAME_BYTES + 1)
+        except ConnectionResetError:
+            payload = b""
+        if payload:
+            return ident, payload if len(payload) <= MAX_FRAME_BYTES else b""  # too long: undecodable
+        sock.close()
+        del self.conns[ident]
+        if self.role == "controller" or ident == self.peer:
+            raise PeerLost(f"the {self.peer_role} is gone: it closed the connection")
+        return None
+
+    def close(self, reason: str | None = None, linger_ms: int = 500) -> None:
+        if reason is not None and self._connection(connect=False) is not None:
+            with contextlib.suppress(LinkError, OSError):
+                self.send_control("bye", reason=reason)
+        for conn in self.conns.values():
+            conn.close()
+        self.conns.clear()
+        if self.listener is not None:
+            self.listener.close()
+            self.listener = None
+            with contextlib.suppress(OSError):
+                os.unlink(self.path)
+
+
+def open_link(role: str, endpoint: str, cfg: LinkSection, rx: SignalTable, tx: SignalTable,
+              stop: Callable[[], bool] = lambda: False) -> Link:
+    """The link of ``cfg.transport``: ZeroMQ, or a Unix-domain socket."""
+    cls = UnixLink if cfg.transport == "unix" else Link
+    return cls(role, endpoint, cfg, rx=rx, tx=tx, stop=stop)

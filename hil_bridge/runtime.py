@@ -26,7 +26,7 @@ from hil_bridge.clock import PlacementError, apply_placement, wait_until
 from hil_bridge.config import Config
 from hil_bridge.constants import NS_PER_S
 from hil_bridge.exits import Exit
-from hil_bridge.link import Interrupted, Link, LinkError
+from hil_bridge.link import Interrupted, Link, LinkError, open_link
 from hil_bridge.records import EventLog, Recorder
 from hil_bridge.signals import SignalTable
 
@@ -288,7 +288,7 @@ def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
         out.write(out_dir)
         return out
     try:
-        link = Link(role, endpoint, cfg.link, rx=rx, tx=tx, stop=stop)
+        link = open_link(role, endpoint, cfg.link, rx=rx, tx=tx, stop=stop)
     except LinkError as exc:
         out.code, out.reason = exc.exit_code, str(exc)
         events.emit("link_failed", reason=out.reason)

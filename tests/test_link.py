@@ -1,4 +1,5 @@
-"""The link's own behaviour, with two real Link ends over a loopback ipc socket."""
+"""The link's own behaviour, with two real Link ends over a loopback socket (ZeroMQ's ipc:// and
+the unix transport's packet socket)."""
 
 from __future__ import annotations
 
@@ -10,20 +11,24 @@ import pytest
 
 from conftest import QUAD
 from hil_bridge import config
-from hil_bridge.link import HandshakeError, Link, PeerLost
+from hil_bridge.link import HandshakeError, Link, PeerLost, open_link
 from hil_bridge.signals import SignalTable
 
 Y = SignalTable.of(("a", "m"), ("b", "m/s"))
 U = SignalTable.of(("f", "N"))
 
 
-def pair(timeout_s: float = 0.6, **shared: Any) -> tuple[Link, Link]:
+TRANSPORTS = pytest.mark.parametrize("transport", ["zmq", "unix"])
+
+
+def pair(transport: str, timeout_s: float = 0.6, **shared: Any) -> tuple[Link, Link]:
     """A plant end and a controller end, shaken hands (the plant's side in a thread)."""
     cfg = config.load(QUAD, [f"link.timeout_s={timeout_s}", "link.heartbeat_s=0.1",
-                             "link.connect_timeout_s=5.0"]).link
-    endpoint = f"ipc:///tmp/hil-test-{uuid.uuid4().hex[:12]}.sock"
-    plant = Link("plant", endpoint, cfg, rx=U, tx=Y)
-    ctrl = Link("controller", endpoint, cfg, rx=Y, tx=U)
+                             "link.connect_timeout_s=5.0", f"link.transport={transport!r}"]).link
+    scheme = "unix" if transport == "unix" else "ipc"
+    endpoint = f"{scheme}:///tmp/hil-test-{uuid.uuid4().hex[:12]}.sock"
+    plant = open_link("plant", endpoint, cfg, rx=U, tx=Y)
+    ctrl = open_link("controller", endpoint, cfg, rx=Y, tx=U)
     errors: list[Exception] = []
 
     def plant_side() -> None:
@@ -48,8 +53,9 @@ def pair(timeout_s: float = 0.6, **shared: Any) -> tuple[Link, Link]:
     return plant, ctrl
 
 
-def test_frames_pass_both_ways_in_order() -> None:
-    plant, ctrl = pair()
+@TRANSPORTS
+def test_frames_pass_both_ways_in_order(transport: str) -> None:
+    plant, ctrl = pair(transport)
     try:
         for k in range(50):
             plant.send(k, 10 * k, [k * 1.0, -k * 0.5])
@@ -63,8 +69,9 @@ def test_frames_pass_both_ways_in_order() -> None:
         ctrl.close()
 
 
-def test_an_idle_controller_sends_heartbeats_then_declares_the_plant_lost() -> None:
-    plant, ctrl = pair(timeout_s=0.6)
+@TRANSPORTS
+def test_an_idle_controller_sends_heartbeats_then_declares_the_plant_lost(transport: str) -> None:
+    plant, ctrl = pair(transport, timeout_s=0.6)
     heartbeats = 0
     try:
         with pytest.raises(PeerLost, match=r"no message from the plant for 0\.6 s"):
@@ -92,7 +99,8 @@ def test_an_idle_controller_sends_heartbeats_then_declares_the_plant_lost() -> N
     assert heartbeats >= 3
 
 
-def test_a_mismatched_config_is_named_at_both_ends() -> None:
+@TRANSPORTS
+def test_a_mismatched_config_is_named_at_both_ends(transport: str) -> None:
     with pytest.raises(HandshakeError, match=r"run\.seed is 2 here but 1 at the peer|refused"):
-        pair(plant_config={"run": {"seed": 1}}, controller_config={"run": {"seed": 2}},
+        pair(transport, plant_config={"run": {"seed": 1}}, controller_config={"run": {"seed": 2}},
              controller_hash="other")
