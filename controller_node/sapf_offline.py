@@ -26,7 +26,7 @@ from controller_node.sapf import SapfController, SapfState, control_step
 from hil_bridge.chains import IDEAL
 from hil_bridge.compiled import kernel
 from hil_bridge.converters import PWM_COUNTS, pwm_cut, pwm_quantise
-from plant_node.sapf import IC, IS, VC, SapfPlant, advance_state, load_connected, observe
+from plant_node.sapf import IC, IS, VC, SapfPlant, advance_segments, observe
 
 BLOCK_TICKS = 10000
 """Ticks per call of the compiled loop: the rows reach the record at least this often."""
@@ -49,10 +49,10 @@ def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.n
     duties out of [0, 1] (``CommandOut.saturated``). Returns (the tick it stopped at, why
     (``DONE`` ...), the flat index of the topology it needs or -1)."""
     size_x = x.shape[0]
-    nxt, cur = np.empty(size_x), np.empty(size_x)
+    cur = np.empty(size_x)
     st_saved, window_saved = np.empty_like(st), np.empty_like(window)
     offsets = np.zeros(substeps + 1, dtype=np.int64)
-    values = np.zeros(substeps + 1)
+    values, enables = np.zeros(substeps + 1), np.zeros(substeps + 1)
     for k in range(first, last):
         st_saved[:] = st
         window_saved[:] = window
@@ -95,17 +95,14 @@ def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.n
         prow[5 + size_x], prow[6 + size_x] = values[0], enable
         prow[7 + size_x], prow[8 + size_x], prow[9 + size_x] = vs, v_pcc, i_l
         # the plant through the tick, cut where u changes
-        load = load_connected(k * dt, load_step[0], load_step[1])
         offsets[n] = substeps
-        cur[:] = x
-        for s in range(n):
-            missing = advance_state(cur, values[s], enable, (k * substeps + offsets[s]) * h, load,
-                                    offsets[s + 1] - offsets[s], slot, p, g, source, w0, nxt)
-            if missing >= 0:
-                st[:] = st_saved
-                window[:] = window_saved
-                return k, NEEDS_TOPOLOGY, missing
-            cur[:] = nxt
+        enables[:n] = enable
+        missing = advance_segments(x, offsets, values, enables, n, k * substeps, h, k * dt, load_step, slot,
+                                   p, g, source, w0, cur)
+        if missing >= 0:
+            st[:] = st_saved
+            window[:] = window_saved
+            return k, NEEDS_TOPOLOGY, missing
         total = 0.0
         for i in range(size_x):
             total += cur[i]
@@ -141,7 +138,6 @@ class Lane:
         dc = law.dc
         steps = (v for pair in zip(dc.step_times_s, dc.step_values_v) for v in pair)
         ref = np.array([dc.reference_v, *steps])
-        load_step = np.array([m.load_step.on_s, m.load_step.off_s])
         x = np.array(m.initial_state(), dtype=float)
         top = m.topologies
         counts = np.zeros(1, dtype=np.int64)
@@ -153,7 +149,7 @@ class Lane:
             while True:
                 k, why, missing = run_ticks(
                     k, last, x, st.values, st.window, st.extras, law.params, ref, cfg.run.control_rate_hz,
-                    cfg.dt_s, cfg.substeps, m.h, load_step, top.slot, top.p, top.g, m.source_table, m.w0,
+                    cfg.dt_s, cfg.substeps, m.h, m.load_times, top.slot, top.p, top.g, m.source_table, m.w0,
                     m.pcc, self.u_path, self.pwm, *self.range, prows[k - first:], crows[k - first:], counts)
                 if why != NEEDS_TOPOLOGY:
                     break

@@ -8,6 +8,7 @@ placement; the plant's cost per sub-step against that ping-pong's round trip.
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import tempfile
@@ -64,6 +65,54 @@ def pingpong(cpu_a: int, cpu_b: int, n: int) -> float:
     finally:
         os.sched_setaffinity(0, old)
         server.wait(timeout=30)
+    return rate
+
+
+def _recv(sock: socket.socket, busy: bool) -> bytes:
+    if not busy:
+        return sock.recv(4096)
+    while True:
+        try:
+            return sock.recv(4096, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            continue
+
+
+def _unix_pong(path: str, cpu: int, n: int, busy: bool) -> None:
+    """The far end of the Unix-socket ping-pong: echo ``n + 1`` messages, then exit."""
+    os.sched_setaffinity(0, {cpu})
+    with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as s:
+        s.connect(path)
+        for _ in range(n + 1):
+            s.send(_recv(s, busy))
+
+
+def unix_pingpong(cpu_a: int, cpu_b: int, n: int, busy: bool) -> float:
+    """Round trips per second of a bare exchange of one measurement-sized frame over the unix
+    transport's socket (blocking, or spinning as ``link.busy_poll`` does)."""
+    path = f"{tempfile.gettempdir()}/hil-bench-{os.getpid()}.unix"
+    old = os.sched_getaffinity(0)
+    with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as listener:
+        listener.bind(path)
+        listener.listen(1)
+        peer = subprocess.Popen([sys.executable, "-m", "hil_bridge.bench", "--unix-pong", path, str(cpu_b),
+                                 str(n), str(int(busy))])
+        try:
+            conn, _ = listener.accept()
+            os.sched_setaffinity(0, {cpu_a})
+            frame = Codec(12).encode(1, 1, time.monotonic_ns(), 0, [0.0] * 12)
+            with conn:
+                conn.send(frame)
+                _recv(conn, busy)
+                t0 = time.perf_counter()
+                for _ in range(n):
+                    conn.send(frame)
+                    _recv(conn, busy)
+                rate = n / (time.perf_counter() - t0)
+        finally:
+            os.sched_setaffinity(0, old)
+            peer.wait(timeout=30)
+            os.unlink(path)
     return rate
 
 
@@ -152,30 +201,36 @@ def plant_cost_us(n: int) -> float:
     return timeit.timeit(lambda: core.model.advance(x, u, 3), number=n) / n / cfg.substeps * 1e6
 
 
-def filter_runs(sim_s: float) -> tuple[float, float, float, float]:
-    """(offline wall s through the compiled loop, the same through the Python loop, lockstep
-    wall s, a bare ping-pong's round trips /s) for ``sim_s`` of the filter under SC: 20 kHz
-    control, 1 us sub-steps, switching instants through the PWM unit."""
+def filter_runs(sim_s: float) -> dict[str, float]:
+    """Wall seconds of ``sim_s`` of the filter under SC (20 kHz control, 1 us sub-steps, switching
+    instants through the PWM unit): offline through the compiled loop (``lane``) and the Python
+    loop (``loop``); in lockstep over ZeroMQ (``zmq``, same CPU) and over the unix transport
+    busy-polling on split CPUs (``unix``); and the bare ping-pongs of each (round trips /s)."""
     import json
 
     from hil_bridge.launcher import write_config
     from hil_bridge.runtime import simulate
     cfg = config.load(CONFIG.with_name("sapf-sc.toml"), [f"run.duration_s={sim_s}"])
-    offline = []
-    for python_loop in ("0", "1"):
+    out: dict[str, float] = {}
+    for name, python_loop in (("lane", "0"), ("loop", "1")):
         os.environ["HIL_PYTHON_LOOP"] = python_loop
         try:
             with tempfile.TemporaryDirectory() as tmp:
                 write_config(cfg, Path(tmp))
-                offline.append(simulate(cfg, Path(tmp)).wall_s)
+                out[name] = simulate(cfg, Path(tmp)).wall_s
         finally:
             del os.environ["HIL_PYTHON_LOOP"]
-    with tempfile.TemporaryDirectory() as tmp:
-        if launch(cfg, Path(tmp), verbose=False) != 0:
-            raise RuntimeError("the filter's lockstep benchmark run failed")
-        lockstep = float(json.loads((Path(tmp) / "summary.json").read_text())["wall_s"])
-    cpu = sorted(os.sched_getaffinity(0))[-1]
-    return offline[0], offline[1], lockstep, pingpong(cpu, cpu, 5000)
+    unix = ['link.transport="unix"', "link.busy_poll=true", 'run.placement="split"']
+    for name, overrides in (("zmq", []), ("unix", unix)):
+        run_cfg = config.load(CONFIG.with_name("sapf-sc.toml"), [f"run.duration_s={sim_s}", *overrides])
+        with tempfile.TemporaryDirectory() as tmp:
+            if launch(run_cfg, Path(tmp), verbose=False) != 0:
+                raise RuntimeError(f"the filter's lockstep benchmark run over {name} failed")
+            out[name] = float(json.loads((Path(tmp) / "summary.json").read_text())["wall_s"])
+    cpus = sorted(os.sched_getaffinity(0))
+    out["zmq_pingpong"] = pingpong(cpus[-1], cpus[-1], 5000)
+    out["unix_pingpong"] = unix_pingpong(cpus[0], cpus[-1], 20000, busy=True)
+    return out
 
 
 def main(quick: bool = False) -> int:
@@ -232,18 +287,22 @@ def main(quick: bool = False) -> int:
     print(f"   {cost:.2f} us per sub-step = {cost * pp / 1e6:.3f} round trips ({1e6 / pp:.1f} us each)")
 
     f_s = 0.2 if quick else 2.0
-    lane, loop, lockstep, pp = filter_runs(f_s)
+    f = filter_runs(f_s)
     print(f"\n6. the shunt active filter (SC), {f_s:g} s at 20 kHz control and 1 us sub-steps, against "
           "real time")
-    print(f"   offline {lane:.2f} s ({f_s / lane:.1f}x real time) in the compiled loop, against {loop:.2f} s "
-          f"in the Python loop ({loop / lane:.1f} times slower)")
-    print(f"   two-process lockstep {lockstep:.2f} s ({f_s / lockstep:.2f}x real time; "
-          f"{f_s * 20000 / lockstep:.0f} ticks/s against a bare ping-pong's {pp:.0f} round trips/s)")
+    print(f"   offline {f['lane']:.2f} s ({f_s / f['lane']:.1f}x real time) in the compiled loop, against "
+          f"{f['loop']:.2f} s in the Python loop ({f['loop'] / f['lane']:.1f} times slower)")
+    for name, what in (("zmq", "ZeroMQ, same CPU"), ("unix", "unix socket, busy-polling on split CPUs")):
+        print(f"   lockstep over {what}: {f[name]:.2f} s ({f_s / f[name]:.2f}x real time; "
+              f"{f_s * 20000 / f[name]:.0f} ticks/s against its bare ping-pong's {f[name + '_pingpong']:.0f} "
+              "round trips/s)")
     return 0
 
 
 if __name__ == "__main__":
     if len(sys.argv) == 5 and sys.argv[1] == "--pong":
         _pong(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+    elif len(sys.argv) == 6 and sys.argv[1] == "--unix-pong":
+        _unix_pong(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5] == "1")
     else:
         sys.exit(main(quick="--quick" in sys.argv))

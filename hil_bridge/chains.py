@@ -277,10 +277,19 @@ class CommandIn:
         self.u = list(initial)
         self.missing = 0
         self._pending: Sequence[float] = list(initial)  # held until the first frame arrives
+        switching = [i for i, sw in enumerate(self._switching) if sw]
+        one = link.ideal and len(switching) == 1 and not any(self.esc_period)
+        self._one_switching = switching[0] if one else -1
+        """Over an ideal link with one switching PWM channel and no ESC (the shunt filter's case),
+        each frame lands at sub-step 0 of its tick: :meth:`timeline` then needs no queue."""
+        self._arrived: Sequence[float] | None = None
 
     def receive(self, tick: int, wire: Sequence[float]) -> None:
         if self.ideal:
             self._pending = wire
+        elif self._one_switching >= 0:
+            self.inbox.impairment.sent += 1
+            self._arrived = wire
         else:
             self.inbox.push(tick * self.substeps, wire)
 
@@ -327,6 +336,8 @@ class CommandIn:
             self.u = list(self._pending)
             return [(0, self.u)]
         start = tick * self.substeps
+        if self._one_switching >= 0:
+            return self._switched_timeline(start)
         released = self.inbox.release(start + self.substeps - 1)
         arrivals = [(max(due, start) - start, values) for due, values in released]
         if not released:
@@ -368,6 +379,39 @@ class CommandIn:
         if released:
             self.wire = released[-1][1]
         self.u = u
+        return timeline
+
+    def _switched_timeline(self, start: int) -> list[tuple[int, list[float]]]:
+        """:meth:`timeline` over an ideal link with one switching channel ``i``: what the general
+        case computes, without its queue and merging. The other channels take this tick's frame
+        at sub-step 0; channel ``i`` switches with the duty in force (the new frame's, else the
+        last one's)."""
+        wire, self._arrived = self._arrived, None
+        if wire is None:
+            self.missing += 1
+            if self.link.on_missing == "safe":
+                self.u = [s.safe_value for s in self.specs]
+                return [(0, list(self.u))]
+        base = list(self.u)
+        i = self._one_switching
+        if wire is not None:
+            for c, w in enumerate(wire):
+                if c != i:
+                    base[c] = self._read(c, w)
+            self.wire = wire
+        if self.wire is None:
+            return [(0, base)]
+        s, pwm = self.specs[i], self.pwms[i]
+        assert pwm is not None
+        offsets, values = self._cut
+        n = pwm_cut(self.wire[i], start, start + self.substeps, start, self.substeps, self.h, pwm.params,
+                    s.unit_min, s.unit_max, offsets, values, 0)
+        timeline = []
+        for off, v in zip(offsets[:n].tolist(), values[:n].tolist()):
+            u = list(base)
+            u[i] = v
+            timeline.append((off, u))
+        self.u = timeline[-1][1]
         return timeline
 
     def saturations(self) -> int:

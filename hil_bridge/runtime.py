@@ -67,6 +67,9 @@ class PlantCore:
         self.columns = (_CLOCK + SignalTable.of(("lateness_ns", "ns"), ("rtt_ns", "ns"), ("missed", "1"))
                         + m.state + m.inputs + m.extras)
         self.groups = {"groups": {"state": m.state.names, "inputs": m.inputs.names, "extras": m.extras.names}}
+        self._advance_timeline: Callable[[Sequence[float], Timeline, int], list[float]] | None = getattr(
+            m, "advance_timeline", None)
+        """Optional: the model's own step through a tick cut into stretches (one call, not one each)."""
 
     def outbound(self, x: Sequence[float], tick: int) -> list[float]:
         """What the plant board puts on the wire at ``tick``: measurements through its chain."""
@@ -86,6 +89,8 @@ class PlantCore:
         try:
             if len(timeline) == 1:
                 nxt: list[float] = self.model.advance(x, timeline[0][1], tick)
+            elif self._advance_timeline is not None:
+                nxt = self._advance_timeline(x, timeline, tick)
             else:
                 nxt = list(x)
                 for n, (first, u) in enumerate(timeline):

@@ -231,6 +231,26 @@ def load_connected(t: float, on_s: float, off_s: float) -> int:
 
 
 @kernel
+def advance_segments(x: np.ndarray, offsets: np.ndarray, duties: np.ndarray, enables: np.ndarray, n: int,
+                     tick_start: int, h: float, t_tick: float, load_step: np.ndarray, slot: np.ndarray,
+                     p: np.ndarray, g: np.ndarray, source: np.ndarray, w0: float, out: np.ndarray) -> int:
+    """A whole tick cut into ``n`` stretches: stretch ``s`` holds (``duties[s]``, ``enables[s]``)
+    from sub-step ``offsets[s]`` to ``offsets[s + 1]`` of the tick that begins at sub-step
+    ``tick_start`` (time ``t_tick``; ``load_step``: the resistor's on and off times); each is
+    :func:`advance_state`. Returns -1, or the topology it needs."""
+    load = load_connected(t_tick, load_step[0], load_step[1])
+    cur, nxt = x.copy(), np.empty(x.shape[0])
+    for s in range(n):
+        missing = advance_state(cur, duties[s], enables[s], (tick_start + offsets[s]) * h, load,
+                                offsets[s + 1] - offsets[s], slot, p, g, source, w0, nxt)
+        if missing >= 0:
+            return missing
+        cur[:] = nxt
+    out[:] = cur
+    return -1
+
+
+@kernel
 def observe(x: np.ndarray, t: float, source: np.ndarray, w0: float,
             pcc: np.ndarray) -> tuple[float, float, float]:
     """(vs, v_pcc, i_L) of state ``x`` at time ``t``. ``pcc[bridge, mode, 0]`` . z is v_pcc with
@@ -338,14 +358,17 @@ class SapfPlant:
             (h, s.peak_v * pct / 100.0, ph) for h, pct, ph in zip(s.harmonic_orders, s.harmonic_pct, phases)]
         self.size = 5 + 2 * len(self.components)
         self.source_table = np.array(self.components, dtype=float)
+        self.load_times = np.array([self.load_step.on_s, self.load_step.off_s])
         self.topologies = Topologies(self._matrices, substeps, self.h, self.size)
         self.pcc = np.array([[[self._pcc_row(b, m, 0.0), self._pcc_row(b, m, 1.0) - self._pcc_row(b, m, 0.0)]
                               for m in range(4)] for b in range(4)])
         """v_pcc = pcc[bridge, mode, 0] . z + w pcc[bridge, mode, 1] . z, per topology."""
         self._memo: tuple[float, list[float], tuple[float, float, float]] | None = None
         self._out = np.empty(len(self.state))
+        self._offsets, self._duties, self._enables = np.zeros(8, dtype=np.int64), np.zeros(8), np.zeros(8)
         x = self.initial_state()
         self.advance(x, [0.0, 0.0], 0, 0, 1)  # warm-up (hil_bridge.compiled)
+        self.advance_timeline(x, [(0, [0.0, 0.0]), (1, [0.0, 0.0])], 0)
         self._observe_now(x, 0.0)
 
     # -- the circuit as linear algebra --------------------------------------------------------
@@ -444,6 +467,25 @@ class SapfPlant:
         top, out = self.topologies, self._out
         while (missing := advance_state(xa, u[0], u[1], t0, self._load(tick * self.dt_s), n_left, top.slot,
                                         top.p, top.g, self.source_table, self.w0, out)) >= 0:
+            top.add(missing)
+        return out.tolist()
+
+    def advance_timeline(self, x: Sequence[float], timeline: Sequence[tuple[int, Sequence[float]]],
+                         tick: int) -> list[float]:
+        """The tick through all its stretches (``PlantCore.advance``'s timeline) in one call."""
+        n = len(timeline)
+        if n >= len(self._duties):
+            self._offsets, self._duties, self._enables = (np.zeros(n + 1, dtype=np.int64), np.zeros(n + 1),
+                                                          np.zeros(n + 1))
+        offsets, duties, enables = self._offsets, self._duties, self._enables
+        for i, (first, u) in enumerate(timeline):
+            offsets[i], duties[i], enables[i] = first, u[0], u[1]
+        offsets[n] = self.substeps
+        xa = np.asarray(x, dtype=float)
+        top, out = self.topologies, self._out
+        while (missing := advance_segments(xa, offsets, duties, enables, n, tick * self.substeps, self.h,
+                                           tick * self.dt_s, self.load_times, top.slot, top.p, top.g,
+                                           self.source_table, self.w0, out)) >= 0:
             top.add(missing)
         return out.tolist()
 

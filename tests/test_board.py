@@ -180,6 +180,28 @@ def test_a_step_through_a_1_5_tick_delay_lands_on_its_sub_step() -> None:
     assert timelines[22] == [(0, [1.0]), (5, [1.0])]
 
 
+@pytest.mark.parametrize("on_missing", ["hold", "safe"])
+def test_the_switched_timeline_shortcut_equals_the_general_case(on_missing: str) -> None:
+    """Over an ideal link a switching channel needs no queue; the shortcut must cut every tick
+    where the general case does, with frames missing now and then (a realtime deadline missed)."""
+    specs = [CommandSpec(output="pwm", unit_min=-1.0, unit_max=1.0, carrier_hz=10_000.0, pwm_mode="switching",
+                         safe_value=0.0, dead_time_s=2e-6), CommandSpec(safe_value=0.0)]
+    link = ImpairmentSpec(on_missing=on_missing)
+    rng = np.random.default_rng(7)
+    fast, general = (CommandIn(specs, DS1104, link, substeps=50, plant_rate_hz=1_000_000, initial=[0.0, 0.0],
+                               rng=np.random.default_rng(1)) for _ in range(2))
+    general._one_switching = -1  # the queue and the merging of the general case
+    assert fast._one_switching == 0
+    for tick in range(400):
+        if tick % 7 != 3:
+            wire = [float(rng.uniform(-0.1, 1.1)), float(tick % 2)]
+            for cin in (fast, general):
+                cin.receive(tick, wire)
+        assert fast.timeline(tick) == general.timeline(tick), tick
+    assert fast.missing == general.missing == 57
+    assert fast.inbox.impairment.sent == general.inbox.impairment.sent == 343
+
+
 def test_pwm_switching_mode_puts_edges_on_their_sub_steps() -> None:
     """A 25 % duty at a 1 kHz carrier, 1 us sub-steps: the gate is high for 250 sub-steps a period."""
     spec = CommandSpec(output="pwm", unit_min=-1.0, unit_max=1.0, carrier_hz=1000.0, pwm_mode="switching",
