@@ -250,19 +250,23 @@ def main(quick: bool = False) -> int:
         ticks_s = float(s["ticks"]) / float(s["wall_s"])  # type: ignore[arg-type]
         print(f"   {name:<12}{pp:>14.0f}{ticks_s:>15.0f}{ticks_s / pp:>8.2f}{ticks_s / 1000:>13.1f}")
 
-    print(f"\n2. realtime pacing, {rt_s:g} s each (both nodes on CPU {same}); lateness of the tick start")
-    print(f"   {'rate':<8}{'scheduling':<14}{'p50 us':>9}{'p99 us':>10}{'max us':>11}"
+    print(f"\n2. realtime pacing, {rt_s:g} s each (ZeroMQ: both nodes on CPU {same}; unix: busy-polling "
+          "on split CPUs); lateness of the tick start")
+    print(f"   {'rate':<8}{'scheduling':<18}{'p50 us':>9}{'p99 us':>10}{'max us':>11}"
           f"{'missed':>9}{'miss rate':>11}")
     policies = [("ordinary", 0)] + ([("SCHED_FIFO 50", 50)] if fifo_allowed() else [])
-    for rate in (1000, 10000):
-        for policy, prio in policies:
-            s = loop_run([f"run.duration_s={rt_s}", f"run.control_rate_hz={rate}", f"plant.rate_hz={rate}",
-                          f"plant.rt_priority={prio}", f"controller.rt_priority={prio}"], mode="realtime")
-            link = s["link"]
-            assert isinstance(link, dict)
-            late = link["lateness"]
-            print(f"   {rate:<8}{policy:<14}{late['p50_us']:>9.1f}{late['p99_us']:>10.1f}"
-                  f"{late['max_us']:>11.1f}{link['missed']:>9}{link['miss_rate']:>11.3%}")
+    unix = ['link.transport="unix"', "link.busy_poll=true", 'run.placement="split"']
+    rows: list[tuple[int, str, int, list[str]]] = [(rate, policy, prio, []) for rate in (1000, 10000)
+                                                   for policy, prio in policies]
+    rows += [(rate, "unix, ordinary", 0, unix) for rate in (10000, 20000)]
+    for rate, policy, prio, extra in rows:
+        s = loop_run([f"run.duration_s={rt_s}", f"run.control_rate_hz={rate}", f"plant.rate_hz={rate}",
+                      f"plant.rt_priority={prio}", f"controller.rt_priority={prio}", *extra], mode="realtime")
+        link = s["link"]
+        assert isinstance(link, dict)
+        late = link["lateness"]
+        print(f"   {rate:<8}{policy:<18}{late['p50_us']:>9.1f}{late['p99_us']:>10.1f}"
+              f"{late['max_us']:>11.1f}{link['missed']:>9}{link['miss_rate']:>11.3%}")
     if not fifo_allowed():
         print("   (SCHED_FIFO refused here: rows with a real-time priority were left out)")
 
