@@ -393,9 +393,9 @@ class UnixLink(Link):
     def _recv_raw(self, deadline_ns: int | None) -> tuple[bytes, bytes] | None:
         """One message (identity, payload) or None when this wait slice ends (a heartbeat
         period at most, or ``deadline_ns``)."""
-        slice_ns = int(self.cfg.heartbeat_s * NS_PER_S)
-        end = time.monotonic_ns() + slice_ns if deadline_ns is None else min(deadline_ns, time.monotonic_ns()
-                                                                             + slice_ns)
+        end = time.monotonic_ns() + int(self.cfg.heartbeat_s * NS_PER_S)
+        if deadline_ns is not None:
+            end = min(end, deadline_ns)
         if self.role == "controller" and self._connection() is None:
             time.sleep(min(0.02, max(0.0, (end - time.monotonic_ns()) / NS_PER_S)))
             return None
