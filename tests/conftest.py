@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -11,6 +12,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import msgpack
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -82,3 +84,31 @@ def record_rows(run: Path, name: str) -> int:
 
 def kill(pid: int, sig: int = signal.SIGKILL) -> None:
     os.kill(pid, sig)
+
+
+def hostile_frames() -> list[bytes]:
+    """What a broken or hostile process might send to the plant's endpoint, and how the plant
+    counts it: undecodable bytes, a wrong length, another schema, NaN and Inf values (two
+    ``non_finite``), and a valid frame from a process that is not the peer (``foreign``)."""
+    from hil_bridge.codec import Codec
+    from hil_bridge.constants import SCHEMA_VERSION
+    four = Codec(4)
+    return [
+        os.urandom(64),
+        msgpack.packb([SCHEMA_VERSION, 5, 5, 0, 0, b"\0" * 8]),
+        msgpack.packb([SCHEMA_VERSION + 7, 5, 5, 0, 0, b"\0" * 32]),
+        four.encode(5, 5, 0, 0, [math.nan, 0.0, 0.0, 0.0]),
+        four.encode(5, 5, 0, 0, [0.0, math.inf, 0.0, 0.0]),
+        four.encode(5, 5, 0, 0, [9.0, 9.0, 9.0, 9.0]),
+    ]
+
+
+HOSTILE_COUNTS = {"undecodable": 1, "length": 1, "schema": 1, "non_finite": 2, "foreign": 1}
+"""How the plant counts :func:`hostile_frames`."""
+
+
+def equals_offline(cfg: Path, run: Path, *args: str) -> bool:
+    """Whether ``run`` recorded exactly what the offline run of ``cfg`` (with ``args``) records."""
+    offline = run.parent / f"{run.name}-offline"
+    assert hil("sim", str(cfg), "--out", str(offline), *args).returncode == 0
+    return hil("compare", str(offline), str(run), "--exact").returncode == 0

@@ -7,7 +7,6 @@ fixture kills whatever is still running when the test ends).
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import socket
@@ -15,14 +14,22 @@ import time
 import uuid
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import pytest
 import zmq
 
-from conftest import QUAD, Processes, events, hil, node_pid, record_rows, wait_for
-from hil_bridge.codec import Codec
-from hil_bridge.constants import SCHEMA_VERSION
+from conftest import (
+    HOSTILE_COUNTS,
+    QUAD,
+    Processes,
+    equals_offline,
+    events,
+    hil,
+    hostile_frames,
+    node_pid,
+    record_rows,
+    wait_for,
+)
 from hil_bridge.records import load_record
 
 SHORT = ("--set", "run.duration_s=2.0")
@@ -155,16 +162,7 @@ def test_malformed_frames_are_counted_and_dropped(tmp_path: Path, procs: Process
     ctx = zmq.Context()
     hostile = ctx.socket(zmq.DEALER)
     hostile.connect(endpoint)
-    four = Codec(4)
-    garbage = [
-        os.urandom(64),                                                         # undecodable
-        msgpack.packb([SCHEMA_VERSION, 5, 5, 0, 0, b"\0" * 8]),                 # length
-        msgpack.packb([SCHEMA_VERSION + 7, 5, 5, 0, 0, b"\0" * 32]),            # schema
-        four.encode(5, 5, 0, 0, [math.nan, 0.0, 0.0, 0.0]),                     # non_finite
-        four.encode(5, 5, 0, 0, [0.0, math.inf, 0.0, 0.0]),                     # non_finite
-        four.encode(5, 5, 0, 0, [9.0, 9.0, 9.0, 9.0]),                          # foreign (valid)
-    ]
-    for g in garbage:
+    for g in hostile_frames():
         hostile.send(g)
     hostile.send_multipart([b"two", b"parts"])                                  # undecodable
     launcher.communicate(timeout=60)
@@ -172,10 +170,8 @@ def test_malformed_frames_are_counted_and_dropped(tmp_path: Path, procs: Process
     ctx.term()
     assert launcher.returncode == 0
     frames = summary(run)["link"]["frames"]["plant"]
-    assert frames == {"undecodable": 2, "length": 1, "schema": 1, "non_finite": 2, "foreign": 1}
-    offline = tmp_path / "offline"
-    assert hil("sim", str(QUAD), "--out", str(offline), "--set", "run.duration_s=30.0").returncode == 0
-    assert hil("compare", str(offline), str(run), "--exact").returncode == 0  # nothing got through
+    assert frames == {**HOSTILE_COUNTS, "undecodable": 2}
+    assert equals_offline(QUAD, run, "--set", "run.duration_s=30.0")  # nothing got through
 
 
 def test_ipc_endpoint_in_use(tmp_path: Path) -> None:

@@ -9,7 +9,6 @@ refused before anything starts.
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import socket
@@ -17,14 +16,23 @@ import time
 import uuid
 from pathlib import Path
 
-import msgpack
 import pytest
 
-from conftest import QUAD, ROOT, Processes, events, hil, node_pid, record_rows, wait_for
+from conftest import (
+    HOSTILE_COUNTS,
+    QUAD,
+    ROOT,
+    Processes,
+    equals_offline,
+    events,
+    hil,
+    hostile_frames,
+    node_pid,
+    record_rows,
+    wait_for,
+)
 from hil_bridge import config
-from hil_bridge.codec import Codec
 from hil_bridge.config import ConfigError
-from hil_bridge.constants import SCHEMA_VERSION
 from hil_bridge.records import load_record
 
 UNIX = ("--set", 'link.transport="unix"')
@@ -40,12 +48,11 @@ def unix_endpoint() -> str:
 @pytest.mark.parametrize(("cfg", "duration"), [(QUAD, "2.0"), (SAPF, "0.05")], ids=["quadrotor", "filter"])
 def test_a_run_over_the_unix_socket_equals_the_offline_run(tmp_path: Path, cfg: Path, duration: str,
                                                            waiting: tuple[str, ...]) -> None:
-    offline, run = tmp_path / "offline", tmp_path / "run"
+    run = tmp_path / "run"
     args = ("--set", f"run.duration_s={duration}", *UNIX, *waiting)
-    assert hil("sim", str(cfg), "--out", str(offline), *args).returncode == 0
     r = hil("run", str(cfg), "--out", str(run), *args)
     assert r.returncode == 0, r.stderr
-    assert hil("compare", str(offline), str(run), "--exact").returncode == 0
+    assert equals_offline(cfg, run, *args)
     s = json.loads((run / "summary.json").read_text())
     assert s["link"]["rtt"]["n"] == s["ticks"] and s["link"]["frames"] == {"plant": {}, "controller": {}}
     assert next(e for e in events(run) if e["event"] == "launch")["endpoint"].startswith("unix:///")
@@ -75,26 +82,16 @@ def test_hostile_connections_are_counted_and_dropped(tmp_path: Path, procs: Proc
     launcher = procs.start("run", str(QUAD), "--out", str(run), "--set", "run.duration_s=20.0", *UNIX,
                            "--set", f"link.endpoint={endpoint!r}")
     wait_for(lambda: record_rows(run, "plant") > 100, 60, "the handshake")
-    four = Codec(4)
-    garbage = [
-        os.urandom(64),                                                         # undecodable
-        msgpack.packb([SCHEMA_VERSION, 5, 5, 0, 0, b"\0" * 8]),                 # length
-        msgpack.packb([SCHEMA_VERSION + 7, 5, 5, 0, 0, b"\0" * 32]),            # schema
-        four.encode(5, 5, 0, 0, [math.nan, 0.0, 0.0, 0.0]),                     # non_finite
-        four.encode(5, 5, 0, 0, [9.0, 9.0, 9.0, 9.0]),                          # foreign (valid)
-        b"\0" * 70000,                                                          # too long: undecodable
-    ]
     with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as hostile:
         hostile.connect(endpoint[len("unix://"):])
-        for g in garbage:
+        for g in hostile_frames():
             hostile.send(g)
+        hostile.send(b"\0" * 70000)                                             # too long: undecodable
         launcher.communicate(timeout=60)
     assert launcher.returncode == 0
     frames = json.loads((run / "summary.json").read_text())["link"]["frames"]["plant"]
-    assert frames == {"undecodable": 2, "length": 1, "schema": 1, "non_finite": 1, "foreign": 1}
-    offline = tmp_path / "offline"
-    assert hil("sim", str(QUAD), "--out", str(offline), "--set", "run.duration_s=20.0").returncode == 0
-    assert hil("compare", str(offline), str(run), "--exact").returncode == 0  # nothing got through
+    assert frames == {**HOSTILE_COUNTS, "undecodable": 2}
+    assert equals_offline(QUAD, run, "--set", "run.duration_s=20.0")  # nothing got through
 
 
 def test_a_path_in_use_is_refused_before_start(tmp_path: Path) -> None:
