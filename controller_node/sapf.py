@@ -168,6 +168,17 @@ def sogi(v1: float, v2: float, v_prev: float, v: float, w: float, k: float,
 
 
 @kernel
+def dc_reference(t: float, table: np.ndarray) -> float:
+    """The DC-link voltage reference at ``t``: ``table`` is (the reference, then a (time, value)
+    pair per step, in time order)."""
+    v: float = table[0]
+    for i in range(1, table.shape[0], 2):
+        if t >= table[i] - 1e-12:
+            v = table[i + 1]
+    return v
+
+
+@kernel
 def control_step(st: np.ndarray, window: np.ndarray, par: np.ndarray, v_s: float, v_pcc: float, i_l: float,
                  i_c: float, vc: float, vc_ref: float, t: float, extras: np.ndarray) -> tuple[float, float]:
     """One tick of the law: the state ``st`` and ``window`` updated in place, ``extras`` written;
@@ -291,17 +302,16 @@ class SapfController:
             getattr(c, "lambda_1_s", 0.0), getattr(c, "t_s", 1.0), getattr(c, "k_a_s", 0.0),
             getattr(c, "boundary_a", 0.0)])
         """The law's parameters, indexed by ``P_H`` .. ``P_BOUNDARY`` (for :func:`control_step`)."""
+        steps = (v for pair in zip(self.dc.step_times_s, self.dc.step_values_v) for v in pair)
+        self.ref_table = np.array([self.dc.reference_v, *steps])
+        """The DC-link reference and its steps, for :func:`dc_reference`."""
         self.step(self.initial_state(), [0.0] * 6, [self.dc.reference_v], 0.0)  # warm-up: hil_bridge.compiled
 
     def initial_state(self) -> SapfState:
         return SapfState(window=np.zeros(self.window if self.dc.half_cycle_filter else 1))
 
     def reference(self, t: float) -> list[float]:
-        v = self.dc.reference_v
-        for ts, vs in zip(self.dc.step_times_s, self.dc.step_values_v):
-            if t >= ts - 1e-12:
-                v = vs
-        return [v]
+        return [dc_reference(t, self.ref_table)]
 
     def step(self, st: SapfState, y: Sequence[float], ref: Sequence[float],
              t: float) -> tuple[SapfState, list[float]]:

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from controller_node.sapf import SapfController, SapfState, control_step
+from controller_node.sapf import SapfController, SapfState, control_step, dc_reference
 from hil_bridge.chains import IDEAL
 from hil_bridge.compiled import kernel
 from hil_bridge.converters import PWM_COUNTS, pwm_cut, pwm_quantise
@@ -44,7 +44,7 @@ def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.n
               w0: float, pcc: np.ndarray, u_path: int, pwm: np.ndarray, low: float, high: float,
               prows: np.ndarray, crows: np.ndarray, counts: np.ndarray) -> tuple[int, int, int]:
     """Ticks ``first .. last - 1`` of the offline loop, rows into ``prows`` / ``crows`` (row 0 is
-    tick ``first``). ``ref`` is (reference, then step time / value pairs). ``pwm`` is the PWM
+    tick ``first``). ``ref`` is the law's ``ref_table`` (:func:`dc_reference`). ``pwm`` is the PWM
     unit's ``Pwm.params``, ``low`` / ``high`` the command's range. ``counts`` gathers the PWM
     duties out of [0, 1] (``CommandOut.saturated``). Returns (the tick it stopped at, why
     (``DONE`` ...), the flat index of the topology it needs or -1)."""
@@ -60,10 +60,7 @@ def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.n
         saturated = False
         # the plant's measurements (ideal chains: the law reads them as they are)
         vs, v_pcc, i_l = observe(x, k * dt, source, w0, pcc)
-        v_ref = ref[0]
-        for i in range(1, ref.shape[0], 2):
-            if t >= ref[i] - 1e-12:
-                v_ref = ref[i + 1]
+        v_ref = dc_reference(t, ref)
         u, enable = control_step(st, window, law, vs, v_pcc, i_l, x[IC], x[VC], v_ref, t, extras)
         if not math.isfinite(u + enable):
             st[:] = st_saved
@@ -73,7 +70,7 @@ def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.n
         crow[0], crow[1], crow[2] = k, t, 0.0
         crow[3], crow[4], crow[5], crow[6], crow[7], crow[8] = vs, v_pcc, x[IS], i_l, x[IC], x[VC]
         crow[9], crow[10], crow[11] = v_ref, u, enable
-        crow[12:18] = extras
+        crow[12:12 + extras.shape[0]] = extras
         # u through the controller board's output and the plant board's input
         n = 1
         offsets[0] = 0
@@ -135,9 +132,6 @@ class Lane:
         from hil_bridge.runtime import Diverged
         cfg, m, law = self.plant_core.cfg, self.model, self.law
         st: SapfState = self.ctrl_core.state
-        dc = law.dc
-        steps = (v for pair in zip(dc.step_times_s, dc.step_values_v) for v in pair)
-        ref = np.array([dc.reference_v, *steps])
         x = np.array(m.initial_state(), dtype=float)
         top = m.topologies
         counts = np.zeros(1, dtype=np.int64)
@@ -148,25 +142,24 @@ class Lane:
             first, last = k, min(n, k + BLOCK_TICKS)
             while True:
                 k, why, missing = run_ticks(
-                    k, last, x, st.values, st.window, st.extras, law.params, ref, cfg.run.control_rate_hz,
-                    cfg.dt_s, cfg.substeps, m.h, m.load_times, top.slot, top.p, top.g, m.source_table, m.w0,
-                    m.pcc, self.u_path, self.pwm, *self.range, prows[k - first:], crows[k - first:], counts)
+                    k, last, x, st.values, st.window, st.extras, law.params, law.ref_table,
+                    cfg.run.control_rate_hz, cfg.dt_s, cfg.substeps, m.h, m.load_times, top.slot, top.p,
+                    top.g, m.source_table, m.w0, m.pcc, self.u_path, self.pwm, *self.range,
+                    prows[k - first:], crows[k - first:], counts)
                 if why != NEEDS_TOPOLOGY:
                     break
                 top.add(missing)
             self.ticks = k
-            rows = k - first
+            kept = k - first + (why == PLANT_DIVERGED)  # the diverging tick's rows are recorded too
             self.ctrl_core.command_out.saturated += int(counts[0])
             counts[0] = 0
-            inbox = self.plant_core.command_in.inbox.impairment
-            if not self.plant_core.command_in.ideal:
-                inbox.sent += rows + (why == PLANT_DIVERGED)  # the frames the Python loop would have queued
-            write(prows[:rows + (why == PLANT_DIVERGED)], crows[:rows + (why == PLANT_DIVERGED)])
-            t = k / cfg.run.control_rate_hz
+            if not self.plant_core.command_in.ideal:  # the frames the Python loop would have queued
+                self.plant_core.command_in.inbox.impairment.sent += kept
+            write(prows[:kept], crows[:kept])
             if why == PLANT_DIVERGED:
-                raise Diverged(f"the plant diverged at tick {k} (t = {t:g} s): its state is no longer finite")
+                raise Diverged.plant(k, k / cfg.run.control_rate_hz)
             if why == LAW_DIVERGED:
-                raise Diverged(f"the control law's command is not finite at tick {k} (t = {t:g} s)")
+                raise Diverged.command(k, k / cfg.run.control_rate_hz)
 
 
 def lane(plant_core: Any, ctrl_core: Any) -> Lane | None:

@@ -36,6 +36,14 @@ class Diverged(Exception):
 
     exit_code = int(Exit.DIVERGED)
 
+    @classmethod
+    def plant(cls, tick: int, t: float, problem: str = "its state is no longer finite") -> Diverged:
+        return cls(f"the plant diverged at tick {tick} (t = {t:g} s): {problem}")
+
+    @classmethod
+    def command(cls, tick: int, t: float) -> Diverged:
+        return cls(f"the control law's command is not finite at tick {tick} (t = {t:g} s)")
+
 
 PLANT_TIMING = ("lateness_ns", "rtt_ns", "missed")
 CONTROLLER_TIMING = ("compute_ns",)
@@ -100,8 +108,7 @@ class PlantCore:
         except (ArithmeticError, ValueError) as exc:  # math.cos(inf), overflow in x**2, ...
             problem = str(exc)
         if problem is not None:
-            t = tick / self.cfg.run.control_rate_hz
-            raise Diverged(f"the plant diverged at tick {tick} (t = {t:g} s): {problem}")
+            raise Diverged.plant(tick, tick / self.cfg.run.control_rate_hz, problem)
         return nxt
 
     def chain_stats(self) -> dict[str, Any]:
@@ -149,7 +156,7 @@ class ControllerCore:
         except (ArithmeticError, ValueError) as exc:
             raise Diverged(f"the control law failed at tick {tick} (t = {t:g} s): {exc}") from None
         if not finite:
-            raise Diverged(f"the control law's command is not finite at tick {tick} (t = {t:g} s)")
+            raise Diverged.command(tick, t)
         extras = self.law.extras_row(self.state) if self.extras else []
         return self.command_out(u), [tick, t, 0, *y, *ref, *u, *extras]
 
