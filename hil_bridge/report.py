@@ -20,7 +20,8 @@ from hil_bridge.records import Record, load_record
 from hil_bridge.summary import format_summary, summarize
 
 
-def _save(fig: matplotlib.figure.Figure, path: Path) -> Path:
+def save_figure(fig: matplotlib.figure.Figure, path: Path) -> Path:
+    """Lay out ``fig``, write it as a PNG at ``path`` and close it: for a plugin's ``plots``."""
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -38,7 +39,7 @@ def plot_path(plant: Record, ctrl: Record, n: int, path: Path) -> Path | None:
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")
     ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_errors(plant: Record, ctrl: Record, n: int, path: Path) -> Path | None:
@@ -53,7 +54,7 @@ def plot_errors(plant: Record, ctrl: Record, n: int, path: Path) -> Path | None:
         ax.grid(alpha=0.3)
     subs[-1, 0].set_xlabel("t [s]")
     fig.suptitle("tracking error (reference - truth)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_commands(plant: Record, n: int, path: Path) -> Path | None:
@@ -69,7 +70,7 @@ def plot_commands(plant: Record, n: int, path: Path) -> Path | None:
     ax.set_title("actuator commands")
     ax.legend(ncol=4, fontsize=8)
     ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_timing(plant: Record, n: int, path: Path) -> Path | None:
@@ -86,7 +87,7 @@ def plot_timing(plant: Record, n: int, path: Path) -> Path | None:
         ax.set_xlabel("us")
         ax.set_title(title)
         ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_view(plant: Record, ctrl: Record, n: int, path: Path, window_s: float = 0.05) -> Path | None:
@@ -110,7 +111,7 @@ def plot_view(plant: Record, ctrl: Record, n: int, path: Path, window_s: float =
         ax.axis("off")
     subs[0, 0].legend(fontsize=7)
     fig.suptitle(f"truth against the controller's view, last {window_s * 1000:g} ms")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_delays(summary: dict[str, Any], path: Path) -> Path | None:
@@ -126,7 +127,7 @@ def plot_delays(summary: dict[str, Any], path: Path) -> Path | None:
         ax.set_title(f"link {direction}: lost {st['lost']} of {st['sent']}", fontsize=9)
         ax.set_xlabel("emulated delay [us]")
         ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def resummarize(run: Path) -> dict[str, Any]:

@@ -548,7 +548,7 @@ class SapfPlant:
         """Waveforms, the source-current spectrum against IEEE 519, THD and Vc over time."""
         import matplotlib.pyplot as plt
 
-        from hil_bridge.report import _save  # the report's figure saver (and its Agg backend)
+        from hil_bridge.report import save_figure  # the figure saver plugins share (and its Agg backend)
         p = summary.get("power", {})
         if not p.get("windows"):
             return []
@@ -572,7 +572,7 @@ class SapfPlant:
             ax.legend(fontsize=7, loc="upper right")
             ax.grid(alpha=0.3)
         axes[-1].set_xlabel("t [s] (three cycles of the last THD window)")
-        made.append(_save(fig, run_dir / "waveforms.png"))
+        made.append(save_figure(fig, run_dir / "waveforms.png"))
         fig, ax = plt.subplots(figsize=(9, 3.5))
         orders = list(range(2, 51))
         ax.bar(orders, p["harmonics_pct_of_il"], color="tab:blue", label="i_s harmonic (% of I_L)")
@@ -583,7 +583,7 @@ class SapfPlant:
         ax.set_title(f"source current, last 10-cycle window: THD {p['thd_pct']:.2f} %, "
                      f"TDD {p['tdd_pct']:.2f} %")
         ax.legend(fontsize=8)
-        made.append(_save(fig, run_dir / "spectrum.png"))
+        made.append(save_figure(fig, run_dir / "spectrum.png"))
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
         ts = [s[0] for s in p["thd_series"]]
         a1.plot(ts, [s[1] for s in p["thd_series"]], "o-")
@@ -599,6 +599,6 @@ class SapfPlant:
         a2.legend(fontsize=7)
         for ax in (a1, a2):
             ax.grid(alpha=0.3)
-        made.append(_save(fig, run_dir / "thd.png"))
+        made.append(save_figure(fig, run_dir / "thd.png"))
         return made
 
