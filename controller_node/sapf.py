@@ -118,7 +118,7 @@ CURRENT_LAWS = {"none": NoFilter, "hysteresis": Hysteresis, "smc": SlidingMode, 
 # The controller's state vector (one float64 array per run, updated in place by each step).
 (V1, V2, THETA, PLL_I, F1, F2, VS_PREV, VPCC_PREV, VC_SUM, VC_NEXT, VC_COUNT, VDC_I, E_I, IC_REF_LAST,
  U_LAST) = range(15)
-STATE_SIZE = 15
+STATE_SIZE = U_LAST + 1
 # The law's parameters, in the order of ``SapfController.params``.
 (P_H, P_W0, P_SOGI_K, P_PLL_WN, P_PLL_ZETA, P_KP, P_KI, P_LIMIT, P_HALF_CYCLE, P_ENABLE_S, P_KIND, P_BAND,
  P_LF, P_RF, P_LAMBDA, P_T, P_K_SMC, P_BOUNDARY) = range(18)

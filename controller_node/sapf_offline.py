@@ -33,6 +33,8 @@ BLOCK_TICKS = 10000
 
 # How ``u`` reaches the H-bridge.
 U_IDEAL, U_AVERAGE, U_SWITCHING = 0, 1, 2
+# The first column of each group in the records (``Lane.layout``).
+C_INPUTS, C_REFERENCES, C_OUTPUTS, C_EXTRAS, P_STATE, P_INPUTS, P_EXTRAS = range(7)
 # What the compiled loop reports when it stops.
 DONE, NEEDS_TOPOLOGY, PLANT_DIVERGED, LAW_DIVERGED = range(4)
 
@@ -42,10 +44,12 @@ def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.n
               law: np.ndarray, ref: np.ndarray, rate: int, dt: float, substeps: int, h: float,
               load_step: np.ndarray, slot: np.ndarray, p: np.ndarray, g: np.ndarray, source: np.ndarray,
               w0: float, pcc: np.ndarray, u_path: int, pwm: np.ndarray, low: float, high: float,
-              prows: np.ndarray, crows: np.ndarray, counts: np.ndarray) -> tuple[int, int, int]:
+              layout: np.ndarray, prows: np.ndarray, crows: np.ndarray,
+              counts: np.ndarray) -> tuple[int, int, int]:
     """Ticks ``first .. last - 1`` of the offline loop, rows into ``prows`` / ``crows`` (row 0 is
     tick ``first``). ``ref`` is the law's ``ref_table`` (:func:`dc_reference`). ``pwm`` is the PWM
-    unit's ``Pwm.params``, ``low`` / ``high`` the command's range. ``counts`` gathers the PWM
+    unit's ``Pwm.params``, ``low`` / ``high`` the command's range. ``layout`` holds the first
+    column of each group of the two records (``Lane.layout``). ``counts`` gathers the PWM
     duties out of [0, 1] (``CommandOut.saturated``). Returns (the tick it stopped at, why
     (``DONE`` ...), the flat index of the topology it needs or -1)."""
     size_x = x.shape[0]
@@ -67,10 +71,14 @@ def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.n
             window[:] = window_saved
             return k, LAW_DIVERGED, -1
         crow = crows[r]
-        crow[0], crow[1], crow[2] = k, t, 0.0
-        crow[3], crow[4], crow[5], crow[6], crow[7], crow[8] = vs, v_pcc, x[IS], i_l, x[IC], x[VC]
-        crow[9], crow[10], crow[11] = v_ref, u, enable
-        crow[12:12 + extras.shape[0]] = extras
+        crow[0], crow[1], crow[2] = k, t, 0.0  # tick, t_s, compute_ns
+        c = layout[C_INPUTS]
+        crow[c], crow[c + 1], crow[c + 2] = vs, v_pcc, x[IS]
+        crow[c + 3], crow[c + 4], crow[c + 5] = i_l, x[IC], x[VC]
+        crow[layout[C_REFERENCES]] = v_ref
+        c = layout[C_OUTPUTS]
+        crow[c], crow[c + 1] = u, enable
+        crow[layout[C_EXTRAS]:layout[C_EXTRAS] + extras.shape[0]] = extras
         # u through the controller board's output and the plant board's input
         n = 1
         offsets[0] = 0
@@ -87,10 +95,13 @@ def run_ticks(first: int, last: int, x: np.ndarray, st: np.ndarray, window: np.n
                 n = pwm_cut(wire, start, start + substeps, start, substeps, h, pwm, low, high,
                             offsets, values, 0)
         prow = prows[r]
-        prow[0], prow[1], prow[2], prow[3], prow[4] = k, t, 0.0, -1.0, 0.0
-        prow[5:5 + size_x] = x
-        prow[5 + size_x], prow[6 + size_x] = values[0], enable
-        prow[7 + size_x], prow[8 + size_x], prow[9 + size_x] = vs, v_pcc, i_l
+        prow[0], prow[1], prow[2], prow[3], prow[4] = k, t, 0.0, -1.0, 0.0  # ..., lateness, rtt, missed
+        c = layout[P_STATE]
+        prow[c:c + size_x] = x
+        c = layout[P_INPUTS]
+        prow[c], prow[c + 1] = values[0], enable
+        c = layout[P_EXTRAS]
+        prow[c], prow[c + 1], prow[c + 2] = vs, v_pcc, i_l
         # the plant through the tick, cut where u changes
         offsets[n] = substeps
         enables[:n] = enable
@@ -124,6 +135,13 @@ class Lane:
         spec = plant_core.command_in.specs[0]
         self.range = (spec.unit_min, spec.unit_max)
         self.ticks = 0
+        pcols, ccols, law = plant_core.columns.names, ctrl_core.columns.names, self.law
+        m = self.model
+        self.layout = np.array([ccols.index(law.inputs.names[0]), ccols.index(law.references.names[0]),
+                                ccols.index(law.outputs.names[0]), ccols.index(law.extras.names[0]),
+                                pcols.index(m.state.names[0]), pcols.index(m.inputs.names[0]),
+                                pcols.index(m.extras.names[0])])
+        """The first column of each group of the two records, indexed by ``C_INPUTS`` .. ``P_EXTRAS``."""
 
     def run(self, n: int, write: Callable[[np.ndarray, np.ndarray], None]) -> None:
         """Ticks 0 .. n - 1, each block of rows handed to ``write`` (plant rows, controller rows).
@@ -144,7 +162,7 @@ class Lane:
                 k, why, missing = run_ticks(
                     k, last, x, st.values, st.window, st.extras, law.params, law.ref_table,
                     cfg.run.control_rate_hz, cfg.dt_s, cfg.substeps, m.h, m.load_times, top.slot, top.p,
-                    top.g, m.source_table, m.w0, m.pcc, self.u_path, self.pwm, *self.range,
+                    top.g, m.source_table, m.w0, m.pcc, self.u_path, self.pwm, *self.range, self.layout,
                     prows[k - first:], crows[k - first:], counts)
                 if why != NEEDS_TOPOLOGY:
                     break
