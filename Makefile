@@ -25,7 +25,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest
 
 ## bench: loop rate against a bare ping-pong, real-time pacing, chains, swarm and tuning, plant cost,
-## the filter against real time (about 5 minutes)
+## the filter against real time (about 3 minutes)
 bench: $(STAMP)
 	$(BIN)/hil bench
 
