@@ -111,7 +111,8 @@ class Link:
         self.rx, self.tx = Codec(len(rx)), Codec(len(tx))
         self.counters: Counter[str] = Counter()
         self.peer: bytes | None = None
-        """The plant's ROUTER: the identity of the controller it shook hands with."""
+        """The plant's side: the identity of the controller it shook hands with (ZeroMQ's ROUTER
+        identity, or the unix transport's connection)."""
         self.joined = False
         """True once the handshake is done (from then on, heartbeats when idle)."""
         self._open(endpoint)
@@ -396,10 +397,10 @@ class UnixLink(Link):
         end = time.monotonic_ns() + int(self.cfg.heartbeat_s * NS_PER_S)
         if deadline_ns is not None:
             end = min(end, deadline_ns)
-        if self.role == "controller" and self._connection() is None:
+        peer = self._connection()
+        if self.role == "controller" and peer is None:  # the plant is not listening yet
             time.sleep(min(0.02, max(0.0, (end - time.monotonic_ns()) / NS_PER_S)))
             return None
-        peer = self._connection()
         if self.cfg.busy_poll and peer is not None:
             while time.monotonic_ns() < end:
                 try:

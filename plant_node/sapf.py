@@ -489,9 +489,6 @@ class SapfPlant:
             top.add(missing)
         return out.tolist()
 
-    def v_source(self, t: float) -> float:
-        return float(sum(amp * math.sin(order * self.w0 * t + ph) for order, amp, ph in self.components))
-
     def _observe(self, x: Sequence[float], t: float) -> tuple[float, float, float]:
         """(vs, v_pcc, i_L) of state ``x`` at time ``t`` (remembered: measure and the record both ask)."""
         memo = self._memo
