@@ -21,35 +21,57 @@ import zmq
 from hil_bridge.codec import MAX_FRAME_BYTES, Codec, Frame, FrameError, control
 from hil_bridge.config import LinkSection
 from hil_bridge.constants import NS_PER_S, SCHEMA_VERSION
+from hil_bridge.exits import Exit
 from hil_bridge.signals import SignalTable
+
+WAIT_SLICE_S = 0.05
+"""The longest a node waits in one call (a receive, a send the peer does not take, a handshake
+step) before it looks at its stop flag, its peer's timeout and its heartbeat. pyzmq restarts a
+receive that a signal interrupts with a fresh timeout, so a stop request is seen within two
+slices, 0.1 s."""
+
+MAX_WIRE_BYTES = 16 * 1024 * 1024
+"""What libzmq itself accepts in one message (ZMQ_MAXMSGSIZE): a bound on the memory one message
+can claim. Messages between :data:`MAX_FRAME_BYTES` and this are read and counted ``oversize``;
+a sender of anything larger has its connection cut by libzmq, which the plant counts
+``connections_cut`` (a socket monitor's disconnect events)."""
 
 
 class LinkError(Exception):
     """A link failure; ``exit_code`` is what the node exits with."""
 
-    exit_code = 1
+    exit_code = int(Exit.FAILED)
 
 
 class EndpointError(LinkError):
-    exit_code = 5
+    exit_code = int(Exit.ENDPOINT)
 
 
 class HandshakeError(LinkError):
-    exit_code = 4
+    exit_code = int(Exit.HANDSHAKE)
 
 
 class PeerLost(LinkError):
-    exit_code = 3
+    exit_code = int(Exit.PEER_LOST)
 
 
 class PeerStopped(LinkError):
     """The peer said bye before the run was complete."""
 
-    exit_code = 3
+    exit_code = int(Exit.PEER_LOST)
 
 
 class Interrupted(LinkError):
-    exit_code = 130
+    exit_code = int(Exit.INTERRUPTED)
+
+
+class PeerCompleted(Exception):
+    """The plant has run all its ticks (its ``end`` message came): the controller's loop ends
+    here, completed, whatever ticks it had still to answer."""
+
+    def __init__(self, ticks: int) -> None:
+        self.ticks = ticks
+        super().__init__(f"the plant completed its {ticks} ticks")
 
 
 def ensure_endpoint_free(endpoint: str) -> None:
@@ -104,9 +126,19 @@ def first_difference(mine: Any, theirs: Any, prefix: str = "") -> str | None:
 
 
 class Link:
+    """One end of our link (over ZeroMQ here; :class:`UnixLink` over a Unix-domain socket).
+
+    Sends and receives never wait longer than :data:`WAIT_SLICE_S` at a time, so a stop request,
+    a silent peer (``timeout_s``, for sends as for receives) and the heartbeat are all looked at
+    in between. With ``realtime`` a data frame the peer's buffer cannot take is dropped and
+    counted (``send_full``) rather than waited for: the tick must not stall; in lockstep a send
+    waits until the peer takes it, or ``timeout_s``.
+    """
+
     def __init__(self, role: str, endpoint: str, cfg: LinkSection, rx: SignalTable,
-                 tx: SignalTable, stop: Callable[[], bool] = lambda: False) -> None:
+                 tx: SignalTable, stop: Callable[[], bool] = lambda: False, realtime: bool = False) -> None:
         self.role, self.endpoint, self.cfg, self.stop = role, endpoint, cfg, stop
+        self.realtime = realtime
         self.rx_table, self.tx_table = rx, tx
         self.rx, self.tx = Codec(len(rx)), Codec(len(tx))
         self.counters: Counter[str] = Counter()
@@ -115,21 +147,29 @@ class Link:
         identity, or the unix transport's connection)."""
         self.joined = False
         """True once the handshake is done (from then on, heartbeats when idle)."""
+        self.peer_ended: int | None = None
+        """The tick count of the peer's ``end`` message, once it came (the end-of-run agreement)."""
+        self._slice_ns = int(min(cfg.heartbeat_s, WAIT_SLICE_S) * NS_PER_S)
+        self.monitor: zmq.Socket[bytes] | None = None
+        """The plant's ZeroMQ socket monitor (its disconnect events)."""
         self._open(endpoint)
         self.last_rx_ns = time.monotonic_ns()
         self.last_tx_ns = self.last_rx_ns
 
     def _open(self, endpoint: str) -> None:
-        role, cfg = self.role, self.cfg
+        role = self.role
         self.ctx = zmq.Context()
         self.sock = self.ctx.socket(zmq.ROUTER if role == "plant" else zmq.DEALER)
+        slice_ms = max(1, self._slice_ns // 1_000_000)
         self.sock.setsockopt(zmq.LINGER, 500)
-        self.sock.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
-        self.sock.setsockopt(zmq.RCVTIMEO, max(1, int(cfg.heartbeat_s * 1000)))
+        self.sock.setsockopt(zmq.MAXMSGSIZE, MAX_WIRE_BYTES)
+        self.sock.setsockopt(zmq.RCVTIMEO, slice_ms)
+        self.sock.setsockopt(zmq.SNDTIMEO, slice_ms)
         try:
             if role == "plant":
                 self.sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
                 ensure_endpoint_free(endpoint)
+                self.monitor = self.sock.get_monitor_socket(zmq.EVENT_DISCONNECTED)
                 self.sock.bind(endpoint)
             else:
                 self.sock.connect(endpoint)
@@ -143,24 +183,50 @@ class Link:
         self._fd: int = int(self.sock.getsockopt(zmq.FD))
 
     # -- sending ---------------------------------------------------------------------------
-    def _send(self, payload: bytes) -> None:
-        try:
-            # Plain send/recv with SNDMORE: pyzmq's *_multipart helpers cost ~4 us more per message.
-            if self.peer is not None:
-                self.sock.send(self.peer, zmq.SNDMORE)
-            self.sock.send(payload)
-        except zmq.ZMQError as exc:
-            raise PeerLost(f"the {self.peer_role} is gone: its connection closed ({exc.strerror})") from None
+    def _send(self, payload: bytes, wait: bool) -> None:
+        """Send one message. ``wait``: until the peer takes it (``timeout_s`` at most, then
+        PeerLost); otherwise a message the peer's buffer cannot take now is dropped and counted."""
+        sock, peer = self.sock, self.peer
+        flags = 0 if wait else zmq.NOBLOCK
+        since = 0
+        while True:
+            try:
+                # Plain send with SNDMORE: pyzmq's *_multipart helpers cost ~4 us more per message.
+                # A ROUTER takes or refuses a message at its first part, so nothing half-sent stays.
+                if peer is not None:
+                    sock.send(peer, zmq.SNDMORE | flags)
+                sock.send(payload, flags)
+                break
+            except zmq.Again:
+                if not wait:
+                    self.counters["send_full"] += 1
+                    return
+                since = since or time.monotonic_ns()
+                self._waiting_since(since, "took no message")
+            except zmq.ZMQError as exc:
+                raise self._gone(exc) from None
         self.last_tx_ns = time.monotonic_ns()
+
+    def _gone(self, exc: OSError | zmq.ZMQError) -> PeerLost:
+        return PeerLost(f"the {self.peer_role} is gone: its connection closed ({exc.strerror})")
+
+    def _waiting_since(self, since_ns: int, what: str) -> None:
+        """Between slices of a send the peer does not take: stop request, then the timeout."""
+        if self.stop():
+            raise Interrupted("interrupted (SIGINT/SIGTERM)")
+        if time.monotonic_ns() - since_ns > self.cfg.timeout_s * NS_PER_S:
+            raise PeerLost(f"the {self.peer_role} {what} for {self.cfg.timeout_s:g} s")
 
     def send(self, tick: int, due: int, values: list[float], echo_ns: int = 0) -> int:
         """Send one data frame; returns its send time (monotonic ns)."""
         now = time.monotonic_ns()
-        self._send(self.tx.encode(tick, due, now, echo_ns, values))
+        self._send(self.tx.encode(tick, due, now, echo_ns, values), wait=not self.realtime)
         return now
 
-    def send_control(self, kind: str, **fields: Any) -> None:
-        self._send(control(kind, **fields))
+    def send_control(self, kind: str, wait: bool = False, **fields: Any) -> None:
+        """A control message; by default dropped if the peer cannot take it now (a heartbeat, a
+        repeated hello, a bye to a peer that may be gone)."""
+        self._send(control(kind, **fields), wait)
 
     @property
     def peer_role(self) -> str:
@@ -170,8 +236,9 @@ class Link:
     def _recv_raw(self, deadline_ns: int | None) -> tuple[bytes, bytes] | None:
         """One raw message (identity, payload), or None when this wait slice ends.
 
-        Without a deadline this blocks for at most one heartbeat period; with one it waits on the
-        socket's file descriptor with microsecond resolution (for realtime mode).
+        Without a deadline this blocks for one wait slice at most; with one it waits on the
+        socket's file descriptor with microsecond resolution (for realtime mode). A deadline
+        already past still takes a message that is waiting.
         """
         sock = self.sock
         if deadline_ns is not None:
@@ -179,7 +246,7 @@ class Link:
                 remaining = (deadline_ns - time.monotonic_ns()) / NS_PER_S
                 if remaining <= 0:
                     return None
-                select.select([self._fd], [], [], min(remaining, self.cfg.heartbeat_s))
+                select.select([self._fd], [], [], min(remaining, WAIT_SLICE_S))
         try:
             first = sock.recv()
         except zmq.Again:
@@ -200,6 +267,9 @@ class Link:
         if got is None:
             return None
         ident, payload = got
+        if len(payload) > MAX_FRAME_BYTES:
+            self.counters["oversize"] += 1
+            return None
         try:
             msg = self.rx.decode(payload)
         except FrameError as exc:
@@ -225,28 +295,89 @@ class Link:
         kind = msg["type"]
         if kind == "bye":
             raise PeerStopped(f"the {self.peer_role} stopped: {msg.get('reason', 'no reason given')}")
+        if kind == "end" and type(msg.get("ticks")) is int:
+            self.peer_ended = int(msg["ticks"])
+            if self.role == "controller":
+                raise PeerCompleted(self.peer_ended)
+            return
         if kind not in ("heartbeat", "hello", "welcome"):  # repeated handshake lines are harmless
             self.counters["unexpected"] += 1
 
-    def wait_data(self, tick: int, deadline_ns: int | None = None) -> Frame | None:
+    def wait_data(self, tick: int, deadline_ns: int | None = None, newest: bool = False) -> Frame | None:
         """The data frame of ``tick``; None if ``deadline_ns`` passes first (realtime mode).
 
-        Older frames are counted as ``stale``, newer ones as ``early``, and dropped.
+        Older frames are counted as ``stale``, newer ones as ``early``, and dropped. With
+        ``newest`` (a real-time controller) any frame from ``tick`` on is taken, and then the
+        newest of those already waiting: a frame the peer could not send, or ticks this node
+        fell behind by, are jumped over and counted ``skipped``, so that it answers the present.
+        A controller learns here that the plant has ended the run (:class:`PeerCompleted`).
         """
         while True:
             msg = self.receive(deadline_ns)
             if msg is None:
-                if deadline_ns is not None and time.monotonic_ns() >= deadline_ns:
-                    self._idle()
-                    return None
                 self._idle()
+                if deadline_ns is not None and time.monotonic_ns() >= deadline_ns:
+                    return None
                 continue
             if isinstance(msg, dict):
                 self._control(msg)
                 continue
-            if msg.tick == tick:
-                return msg
+            if msg.tick == tick or (newest and msg.tick > tick):
+                return self._newest(msg, tick) if newest else msg
             self.counters["stale" if msg.tick < tick else "early"] += 1
+
+    def _newest(self, frame: Frame, tick: int) -> Frame:
+        """``frame``, or the newest data frame already waiting behind it."""
+        while True:
+            msg = self.receive(time.monotonic_ns())  # only what is there now
+            if msg is None:
+                break
+            if isinstance(msg, dict):
+                self._control(msg)
+            elif msg.tick > frame.tick:
+                frame = msg
+            else:
+                self.counters["stale"] += 1
+        if frame.tick > tick:
+            self.counters["skipped"] += frame.tick - tick
+        return frame
+
+    # -- the end of a run ------------------------------------------------------------------
+    def finish(self, ticks: int) -> bool:
+        """Agree the end of a completed run with the peer; True if the peer confirmed it.
+
+        The plant, having run all its ticks, says ``end`` and waits for the controller's
+        ``end`` (``timeout_s`` at most; answers still in flight are counted ``after_end``). The
+        controller, having answered all its ticks or been told of the end, answers ``end``.
+        Neither closes its socket before then, so a lagging peer never writes to a closed one.
+        The plant's run is complete whatever the controller does now (False: it did not
+        confirm); a controller whose plant never says ``end`` loses it (PeerLost) as in a run.
+        """
+        if self.role == "plant":
+            self._count_disconnects()
+            self.send_control("end", wait=True, ticks=ticks)
+        while self.peer_ended is None:
+            try:
+                msg = self.receive()
+            except PeerLost:
+                if self.role == "plant":
+                    return False  # the controller closed its end before confirming
+                raise
+            if msg is None:
+                try:
+                    self._idle()
+                except PeerLost:
+                    if self.role == "plant":
+                        return False
+                    raise
+            elif isinstance(msg, dict):
+                with contextlib.suppress(PeerCompleted):
+                    self._control(msg)
+            else:
+                self.counters["after_end" if self.role == "plant" else "stale"] += 1
+        if self.role == "controller":
+            self.send_control("end", wait=True, ticks=ticks)
+        return True
 
     # -- handshake ---------------------------------------------------------------------------
     def _info(self, config: Mapping[str, Any], config_hash: str) -> dict[str, Any]:
@@ -319,12 +450,29 @@ class Link:
         raise PeerLost(f"no {self.peer_role} answered on {self.endpoint} within "
                        f"{self.cfg.connect_timeout_s:g} s (link.connect_timeout_s)")
 
+    def _count_disconnects(self) -> None:
+        """Connections the plant's socket lost: a hostile or stray process that left, or one
+        libzmq cut for a message over :data:`MAX_WIRE_BYTES` (counted ``disconnected``)."""
+        if self.monitor is None:
+            return
+        while self.monitor.poll(0):
+            self.monitor.recv_multipart()
+            self.counters["disconnected"] += 1
+
     def close(self, reason: str | None = None, linger_ms: int = 500) -> None:
+        """Close the socket; ``reason``: say bye with it first (a run that did not complete)."""
         if reason is not None and (self.peer is not None or self.role == "controller"):
             with contextlib.suppress(LinkError, zmq.ZMQError):
                 self.send_control("bye", reason=reason)
+        if self.monitor is not None:
+            if self.peer_ended is None:  # after the end, the controller's own leaving is no news
+                self._count_disconnects()
+            self.sock.disable_monitor()
+            self.monitor.close(linger=0)
+            self.monitor = None
         self.sock.close(linger=linger_ms)
         self.ctx.term()
+
 
 
 UNIX_SCHEME = "unix://"
@@ -379,22 +527,30 @@ class UnixLink(Link):
             self.conns[b""] = conn
         return conn
 
-    def _send(self, payload: bytes) -> None:
+    def _send(self, payload: bytes, wait: bool) -> None:
         conn = self._connection()
         if conn is None:
             return  # before the handshake: the hello is repeated every heartbeat
-        try:
-            conn.send(payload)
-        except BlockingIOError:
-            self.counters["send_full"] += 1  # the peer is not reading: drop, as ZeroMQ's ROUTER does
-        except OSError as exc:
-            raise PeerLost(f"the {self.peer_role} is gone: its connection closed ({exc.strerror})") from None
+        since = 0
+        while True:
+            try:
+                conn.send(payload)
+                break
+            except BlockingIOError:
+                if not wait:
+                    self.counters["send_full"] += 1  # the peer is not reading: drop, as ZeroMQ's ROUTER does
+                    return
+                since = since or time.monotonic_ns()
+                self._waiting_since(since, "took no message")
+                select.select([], [conn], [], WAIT_SLICE_S)
+            except OSError as exc:
+                raise self._gone(exc) from None
         self.last_tx_ns = time.monotonic_ns()
 
     def _recv_raw(self, deadline_ns: int | None) -> tuple[bytes, bytes] | None:
-        """One message (identity, payload) or None when this wait slice ends (a heartbeat
-        period at most, or ``deadline_ns``)."""
-        end = time.monotonic_ns() + int(self.cfg.heartbeat_s * NS_PER_S)
+        """One message (identity, payload) or None when this wait slice ends (one wait slice at
+        most, or ``deadline_ns``; a deadline already past still takes a message that waits)."""
+        end = time.monotonic_ns() + self._slice_ns
         if deadline_ns is not None:
             end = min(end, deadline_ns)
         peer = self._connection()
@@ -402,16 +558,14 @@ class UnixLink(Link):
             time.sleep(min(0.02, max(0.0, (end - time.monotonic_ns()) / NS_PER_S)))
             return None
         if self.cfg.busy_poll and peer is not None:
-            while time.monotonic_ns() < end:
+            while True:
                 try:
                     return self._take(self.peer or b"", peer)
                 except BlockingIOError:
-                    continue
-            return None
+                    if time.monotonic_ns() >= end:
+                        return None
         while True:
-            remaining = (end - time.monotonic_ns()) / NS_PER_S
-            if remaining <= 0:
-                return None
+            remaining = max(0.0, (end - time.monotonic_ns()) / NS_PER_S)
             waiting = list(self.conns.values()) + ([self.listener] if self.listener is not None else [])
             ready, _, _ = select.select(waiting, [], [], remaining)
             for sock in ready:
@@ -426,15 +580,18 @@ class UnixLink(Link):
                     got = self._take(ident, sock)
                     if got is not None:
                         return got
+            if time.monotonic_ns() >= end:
+                return None
 
     def _take(self, ident: bytes, sock: socket.socket) -> tuple[bytes, bytes] | None:
-        """Read one message; a closed connection is forgotten, or the peer lost if it was the peer."""
+        """Read one message; a closed connection is forgotten, or the peer lost if it was the peer.
+        A message longer than :data:`MAX_FRAME_BYTES` comes out cut at one byte more (``oversize``)."""
         try:
             payload = sock.recv(MAX_FRAME_BYTES + 1)
         except ConnectionResetError:
             payload = b""
         if payload:
-            return ident, payload if len(payload) <= MAX_FRAME_BYTES else b""  # too long: undecodable
+            return ident, payload
         sock.close()
         del self.conns[ident]
         if self.role == "controller" or ident == self.peer:
@@ -456,7 +613,7 @@ class UnixLink(Link):
 
 
 def open_link(role: str, endpoint: str, cfg: LinkSection, rx: SignalTable, tx: SignalTable,
-              stop: Callable[[], bool] = lambda: False) -> Link:
+              stop: Callable[[], bool] = lambda: False, realtime: bool = False) -> Link:
     """The link of ``cfg.transport``: ZeroMQ, or a Unix-domain socket."""
     cls = UnixLink if cfg.transport == "unix" else Link
-    return cls(role, endpoint, cfg, rx=rx, tx=tx, stop=stop)
+    return cls(role, endpoint, cfg, rx=rx, tx=tx, stop=stop, realtime=realtime)

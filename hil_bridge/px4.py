@@ -24,6 +24,7 @@ import numpy as np
 from hil_bridge.clock import wait_until
 from hil_bridge.config import Config
 from hil_bridge.constants import NS_PER_S
+from hil_bridge.exits import Exit
 from hil_bridge.frames import (
     ENU_TO_NED,
     FLU_TO_FRD,
@@ -101,7 +102,7 @@ class MavStream:
 def _shell(role: str, cfg: Config, out_dir: Path, cpu: int, loop: Any, rec: Recorder,
            on_fault: Any) -> Outcome:
     events, out, stop = start_node(role, cfg, out_dir, cpu)
-    if out.code:
+    if out.code == int(Exit.CONFIG):
         rec.close()
         out.write(out_dir)
         return out
@@ -109,10 +110,14 @@ def _shell(role: str, cfg: Config, out_dir: Path, cpu: int, loop: Any, rec: Reco
     events.emit("started", transport="mavlink")
     try:
         loop(out, stop, tlog, events)
+        out.completed()
     except (PeerLost, Interrupted, EndpointError, Diverged) as exc:
         out.code, out.reason = exc.exit_code, str(exc)
         on_fault(out.reason)
         events.emit("stopped", reason=out.reason, tick=out.ticks)
+    except Exception as exc:  # a crash is recorded as one, with the actuators made safe
+        events.emit("crashed", reason=out.crashed(exc), tick=out.ticks)
+        on_fault(out.reason)
     finally:
         tlog.close()
         rec.close()

@@ -12,7 +12,9 @@ import json
 import math
 import os
 import signal
+import sys
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +28,7 @@ from hil_bridge.clock import PlacementError, apply_placement, wait_until
 from hil_bridge.config import Config
 from hil_bridge.constants import NS_PER_S
 from hil_bridge.exits import Exit
-from hil_bridge.link import Interrupted, Link, LinkError, open_link
+from hil_bridge.link import Interrupted, Link, LinkError, PeerCompleted, open_link
 from hil_bridge.records import EventLog, Recorder
 from hil_bridge.signals import SignalTable
 
@@ -180,15 +182,28 @@ def check_cores(cfg: Config) -> None:
 
 @dataclass
 class Outcome:
-    """How one loop ended: written as ``ROLE.node.json`` beside its record."""
+    """How one loop ended: written as ``ROLE.node.json`` beside its record. It says ``completed``
+    only once the loop has said so (:meth:`completed`): until then a run that stops for any
+    reason is not mistaken for a finished one."""
 
     role: str
-    code: int = int(Exit.OK)
-    reason: str = "completed"
+    code: int = int(Exit.FAILED)
+    reason: str = "did not finish"
     ticks: int = 0
     wall_s: float = 0.0
     frames: dict[str, int] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+
+    def completed(self) -> None:
+        self.code, self.reason = int(Exit.OK), "completed"
+
+    def crashed(self, exc: BaseException) -> str:
+        """Record an unexpected exception (its traceback goes to stderr, the node's log); returns
+        the reason: the exception's last line."""
+        traceback.print_exc(file=sys.stderr)
+        last = traceback.format_exception_only(type(exc), exc)[-1].strip()
+        self.code, self.reason = int(Exit.FAILED), f"internal error: {last}"
+        return self.reason
 
     def write(self, out_dir: Path) -> None:
         body = {"role": self.role, "exit_code": self.code, "reason": self.reason, "ticks": self.ticks,
@@ -209,6 +224,7 @@ def simulate(cfg: Config, out_dir: Path) -> Outcome:
     out = Outcome("offline")
     lane = offline_lane(plant, ctrl)
     x = model.initial_state()
+    events = EventLog(out_dir / "events.jsonl", "offline")
 
     def write(prows: np.ndarray, crows: np.ndarray) -> None:
         prec.write_block(prows)
@@ -230,8 +246,15 @@ def simulate(cfg: Config, out_dir: Path) -> Outcome:
                 prec.write(plant.row(k, x, timeline[0][1], rtt_ns=-1))  # -1: no link, nothing measured
                 x = plant.advance(x, timeline, k)
                 out.ticks = k + 1
+        out.completed()
     except Diverged as exc:
         out.code, out.reason = exc.exit_code, str(exc)
+    except Exception as exc:  # a fault in a plugin or in the bench: a crash, never a completion
+        events.emit("crashed", reason=out.crashed(exc), tick=out.ticks)
+        if lane is None:  # the compiled loop keeps its state to itself
+            safe = model.safe_input()
+            prec.write(plant.row(out.ticks, x, safe))
+            events.emit("safe_state", inputs=dict(zip(model.inputs.names, safe)), reason=out.reason)
     finally:
         out.extra["chains"] = {**plant.chain_stats(), **ctrl.chain_stats()}
         out.wall_s = time.perf_counter() - start
@@ -294,24 +317,28 @@ def start_node(role: str, cfg: Config, out_dir: Path, cpu: int) -> tuple[EventLo
 def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
               loop: Callable[[Link, Outcome, StopFlag], None], rx: SignalTable, tx: SignalTable,
               on_fault: Callable[[str], None], stats: Callable[[], dict[str, Any]]) -> Outcome:
-    """The shell both nodes share: placement, link, handshake, loop, orderly end."""
+    """The shell both nodes share: placement, link, handshake, loop, the agreed end."""
     events, out, stop = start_node(role, cfg, out_dir, cpu)
-    if out.code:
+    if out.code == int(Exit.CONFIG):
         out.write(out_dir)
         return out
     try:
-        link = open_link(role, endpoint, cfg.link, rx=rx, tx=tx, stop=stop)
+        link = open_link(role, endpoint, cfg.link, rx=rx, tx=tx, stop=stop,
+                         realtime=cfg.run.mode == "realtime")
     except LinkError as exc:
         out.code, out.reason = exc.exit_code, str(exc)
         events.emit("link_failed", reason=out.reason)
         out.write(out_dir)
         return out
     events.emit("started", endpoint=endpoint, mode=cfg.run.mode, config_hash=cfg.hash)
-    bye = "completed"
+    bye: str | None = None
     try:
         link.handshake(cfg.resolved_shared, cfg.hash)
         events.emit("handshake", peer=link.peer_role)
         loop(link, out, stop)
+        confirmed = link.finish(out.ticks)
+        events.emit("end", ticks=out.ticks, peer_ticks=link.peer_ended, confirmed=confirmed)
+        out.completed()
     except (LinkError, Diverged) as exc:
         out.code, out.reason = exc.exit_code, str(exc)
         if isinstance(exc, Interrupted) and stop.signal:
@@ -320,11 +347,9 @@ def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
         on_fault(out.reason)
         events.emit("stopped", reason=out.reason, tick=out.ticks)
     except Exception as exc:  # an internal fault must still leave a safe, readable run
-        out.code, out.reason = int(Exit.FAILED), f"internal error: {type(exc).__name__}: {exc}"
-        bye = out.reason
+        bye = out.crashed(exc)
         on_fault(out.reason)
         events.emit("crashed", reason=out.reason, tick=out.ticks)
-        raise
     finally:
         out.frames = dict(link.counters)
         out.extra["chains"] = stats()
@@ -394,19 +419,27 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
     events = EventLog(out_dir / "events.jsonl", "controller")
 
     def loop(link: Link, out: Outcome, stop: StopFlag) -> None:
+        # In real time the controller answers the newest frame: one the plant could not send,
+        # or ticks this node fell behind by, are jumped over (counted ``skipped``), not waited for.
+        newest = cfg.run.mode == "realtime"
         t0 = time.perf_counter()
+        k = 0
         try:
-            for k in range(cfg.run.ticks):
+            while k < cfg.run.ticks:
                 if stop.set:
                     raise Interrupted("interrupted")
-                frame = link.wait_data(k)
+                frame = link.wait_data(k, newest=newest)
                 assert frame is not None  # no deadline: wait_data returns a frame or raises
+                k = frame.tick
                 begin = time.monotonic_ns()
                 u, row = core.step(k, frame.values)
                 sent = link.send(k, frame.due, u, echo_ns=frame.send_ns)
                 row[2] = sent - begin
                 rec.write(row)
-                out.ticks = k + 1
+                k += 1
+                out.ticks = k
+        except PeerCompleted:
+            pass  # the plant ran all its ticks while this node was behind: the run is complete
         finally:
             out.wall_s = time.perf_counter() - t0
 

@@ -165,12 +165,17 @@ def test_malformed_frames_are_counted_and_dropped(tmp_path: Path, procs: Process
     for g in hostile_frames():
         hostile.send(g)
     hostile.send_multipart([b"two", b"parts"])                                  # undecodable
+    hostile.send(b"\0" * 70000)                                                 # oversize
+    huge = ctx.socket(zmq.DEALER)  # over libzmq's own limit: it cuts this connection
+    huge.connect(endpoint)
+    huge.send(b"\0" * (17 * 1024 * 1024))
     launcher.communicate(timeout=60)
     hostile.close(linger=0)
+    huge.close(linger=0)
     ctx.term()
     assert launcher.returncode == 0
     frames = summary(run)["link"]["frames"]["plant"]
-    assert frames == {**HOSTILE_COUNTS, "undecodable": 2}
+    assert frames == {**HOSTILE_COUNTS, "undecodable": 2, "oversize": 1, "disconnected": 1}
     assert equals_offline(QUAD, run, "--set", "run.duration_s=30.0")  # nothing got through
 
 

@@ -86,11 +86,11 @@ def test_hostile_connections_are_counted_and_dropped(tmp_path: Path, procs: Proc
         hostile.connect(endpoint[len("unix://"):])
         for g in hostile_frames():
             hostile.send(g)
-        hostile.send(b"\0" * 70000)                                             # too long: undecodable
+        hostile.send(b"\0" * 70000)                                             # too long: oversize
         launcher.communicate(timeout=60)
     assert launcher.returncode == 0
     frames = json.loads((run / "summary.json").read_text())["link"]["frames"]["plant"]
-    assert frames == {**HOSTILE_COUNTS, "undecodable": 2}
+    assert frames == {**HOSTILE_COUNTS, "oversize": 1}
     assert equals_offline(QUAD, run, "--set", "run.duration_s=20.0")  # nothing got through
 
 
