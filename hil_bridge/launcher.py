@@ -20,7 +20,7 @@ from hil_bridge.config import Config
 from hil_bridge.exits import Exit
 from hil_bridge.link import EndpointError, ensure_endpoint_free
 from hil_bridge.mavlink_links import peer_endpoint
-from hil_bridge.records import EventLog
+from hil_bridge.records import EventLog, record_rows
 from hil_bridge.summary import format_summary, summarize
 
 START_FAILURES = frozenset({int(Exit.CONFIG), int(Exit.ENDPOINT)})
@@ -121,7 +121,8 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     first_failure: tuple[str, int] | None = None
     failed_at = 0.0
-    escalated: set[tuple[str, bool]] = set()
+    signalled: dict[str, signal.Signals] = {}
+    """The last signal the launcher itself sent each node: each is sent once, never repeated."""
     try:
         for role in ("plant", "controller"):
             if interrupted:
@@ -146,18 +147,18 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
                             if other.poll() is None:
                                 other.send_signal(signal.SIGINT)
             # Bounded: a node that does not stop by itself after its peer failed, or after an
-            # interrupt, gets SIGTERM, then SIGKILL.
+            # interrupt, gets one SIGTERM, then after a grace period one SIGKILL. (A signal sent
+            # again and again would restart the node's every wait and keep it from its stop flag.)
             waited = time.monotonic() - (interrupted[0][1] if interrupted else failed_at)
             patience = GRACE_S if interrupted else cfg.link.timeout_s + GRACE_S
             if (first_failure or interrupted) and waited > patience:
                 for role, p in procs.items():
-                    if p.poll() is None:
-                        hard = waited > patience + GRACE_S
-                        if (role, hard) not in escalated:
-                            escalated.add((role, hard))
-                            events.emit("child_stopped", role=role, signal="SIGKILL" if hard else "SIGTERM",
-                                        why="it did not stop by itself")
-                        p.send_signal(signal.SIGKILL if hard else signal.SIGTERM)
+                    want = signal.SIGKILL if waited > patience + GRACE_S else signal.SIGTERM
+                    if p.poll() is None and signalled.get(role) != want:
+                        signalled[role] = want
+                        events.emit("child_stopped", role=role, signal=want.name,
+                                    why="it did not stop by itself")
+                        p.send_signal(want)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -165,6 +166,8 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
         if private and os.path.exists(private):
             os.unlink(private)
 
+    for role, p in procs.items():
+        _node_left(run_dir, role, p.returncode)
     code, reason = int(Exit.OK), "completed"
     nodes = {r: _node_reason(run_dir, r) for r in procs}
     if interrupted:
@@ -194,6 +197,17 @@ def cause(codes: dict[str, int | None], first: tuple[str, int]) -> tuple[str, in
             if code is not None and wanted(code):
                 return role, code
     return first
+
+
+def _node_left(run_dir: Path, role: str, rc: int) -> None:
+    """A node killed by a signal writes no outcome of its own: the launcher writes what it saw
+    (the node's record, if any, is whole up to its last flush)."""
+    path = run_dir / f"{role}.node.json"
+    if rc < 0 and not path.exists():
+        rows = record_rows(run_dir / role)
+        body = {"role": role, "exit_code": rc, "reason": f"{_describe_exit(rc)} before it wrote its outcome",
+                "ticks": rows, "wall_s": 0.0, "written_by": "launcher"}
+        path.write_text(json.dumps(body, indent=1) + "\n")
 
 
 def _node_reason(run_dir: Path, role: str) -> str | None:

@@ -100,6 +100,14 @@ class Record:
         return (c for c in self.columns if c not in self.timing)
 
 
+def record_rows(base: Path) -> int:
+    """How many whole rows ``base.f64`` holds (0 if there is no record), without reading it."""
+    header, data = base.with_suffix(".json"), base.with_suffix(".f64")
+    if not (header.exists() and data.exists()):
+        return 0
+    return data.stat().st_size // (8 * len(json.loads(header.read_text())["columns"]))
+
+
 def load_record(base: str | Path) -> Record:
     """Load ``base.f64`` with its ``base.json``; a partly written last row is left out."""
     base = Path(base)

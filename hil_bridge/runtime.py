@@ -336,6 +336,7 @@ def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
         link.handshake(cfg.resolved_shared, cfg.hash)
         events.emit("handshake", peer=link.peer_role)
         loop(link, out, stop)
+        events.emit("ticks_done", ticks=out.ticks)
         confirmed = link.finish(out.ticks)
         events.emit("end", ticks=out.ticks, peer_ticks=link.peer_ended, confirmed=confirmed)
         out.completed()
