@@ -206,7 +206,8 @@ def hil_with(module_dir: Path, *args: str) -> subprocess.CompletedProcess[str]:
 @pytest.mark.parametrize(("key", "value", "error"), [("plant.model", "faulty:FaultyPlant", "IndexError"),
                                                     ("controller.law", "faulty:FaultyLaw", "KeyError")],
                          ids=["plant", "law"])
-def test_a_crash_is_recorded_as_a_crash(tmp_path: Path, command: str, key: str, value: str, error: str) -> None:
+def test_a_crash_is_recorded_as_a_crash(tmp_path: Path, command: str, key: str, value: str,
+                                        error: str) -> None:
     (tmp_path / "faulty.py").write_text(FAULTY)
     run = tmp_path / "run"
     done = hil_with(tmp_path, command, str(QUAD), "--out", str(run), "--set", f"{key}={value!r}",
