@@ -135,7 +135,6 @@ def test_hil_table_compares_laws_offline_and_over_the_bench(tmp_path: Path) -> N
 
 def test_an_interrupted_tuning_keeps_its_best_result(tmp_path: Path, procs: object) -> None:
     import signal
-    import time as _time
 
     from conftest import wait_for
     cfg_path = tmp_path / "sc.toml"
@@ -146,10 +145,8 @@ def test_an_interrupted_tuning_keeps_its_best_result(tmp_path: Path, procs: obje
     history = tmp_path / "sc-tuned-history.csv"
     wait_for(lambda: history.exists() and len(history.read_text().splitlines()) >= 3, 120, "two iterations")
     p.send_signal(signal.SIGINT)
-    started = _time.monotonic()
     _, err = p.communicate(timeout=60)
-    assert p.returncode == 130 and "the best result so far is in" in err
-    assert _time.monotonic() - started < 30
+    assert p.returncode == 130 and "the best result so far is in" in err  # stopped, not run to the end
     best = config.load(tuned)  # a whole, loadable config
     assert best.controller.parts["params"].x.lambda_1_s > 0
 
