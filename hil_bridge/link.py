@@ -147,6 +147,9 @@ class Link:
         identity, or the unix transport's connection)."""
         self.joined = False
         """True once the handshake is done (from then on, heartbeats when idle)."""
+        self.heard = False
+        """True once anything decodable came from the peer's side (a controller that never heard
+        its plant has nobody to deliver a last bye to, and closes without lingering)."""
         self.peer_ended: int | None = None
         """The tick count of the peer's ``end`` message, once it came (the end-of-run agreement)."""
         self._slice_ns = int(min(cfg.heartbeat_s, WAIT_SLICE_S) * NS_PER_S)
@@ -424,6 +427,7 @@ class Link:
             if not isinstance(msg, dict):
                 self.counters["early"] += 1
                 continue
+            self.heard = True
             kind = msg["type"]
             if self.role == "plant" and kind == "hello":
                 self.peer = ident
@@ -461,6 +465,8 @@ class Link:
 
     def close(self, reason: str | None = None, linger_ms: int = 500) -> None:
         """Close the socket; ``reason``: say bye with it first (a run that did not complete)."""
+        if self.role == "controller" and not self.heard:
+            reason, linger_ms = None, 0
         if reason is not None and (self.peer is not None or self.role == "controller"):
             with contextlib.suppress(LinkError, zmq.ZMQError):
                 self.send_control("bye", reason=reason)

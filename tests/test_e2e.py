@@ -135,7 +135,7 @@ def test_plant_killed_mid_run(tmp_path: Path, procs: Processes) -> None:
     assert len(load_record(run / "plant")) > 500  # the killed plant's record kept what it had flushed
 
 
-def test_ctrl_c_stops_both_within_a_second(tmp_path: Path, procs: Processes) -> None:
+def test_ctrl_c_stops_both_on_the_one_forwarded_signal(tmp_path: Path, procs: Processes) -> None:
     run = tmp_path / "run"
     launcher = procs.start("run", str(QUAD), "--out", str(run), *LONG)
     wait_for(lambda: record_rows(run, "plant") > 500, 60, "the run to fly")
