@@ -356,23 +356,21 @@ class Link:
         The plant's run is complete whatever the controller does now (False: it did not
         confirm); a controller whose plant never says ``end`` loses it (PeerLost) as in a run.
         """
+        try:
+            return self._agree_end(ticks)
+        except (PeerLost, PeerStopped):
+            if self.role == "plant":
+                return False  # the controller left, fell silent or stopped before it confirmed
+            raise
+
+    def _agree_end(self, ticks: int) -> bool:
         if self.role == "plant":
             self._count_disconnects()
             self.send_control("end", wait=True, ticks=ticks)
         while self.peer_ended is None:
-            try:
-                msg = self.receive()
-            except PeerLost:
-                if self.role == "plant":
-                    return False  # the controller closed its end before confirming
-                raise
+            msg = self.receive()
             if msg is None:
-                try:
-                    self._idle()
-                except PeerLost:
-                    if self.role == "plant":
-                        return False
-                    raise
+                self._idle()
             elif isinstance(msg, dict):
                 with contextlib.suppress(PeerCompleted):
                     self._control(msg)
