@@ -110,19 +110,31 @@ def load_profile(name_or_path: str) -> BoardProfile:
     if not path.exists():
         known = ", ".join(sorted(p.stem for p in BOARDS_DIR.glob("*.toml")))
         raise FileNotFoundError(f"one of {known}, or a path to a profile TOML; {name_or_path!r} not found")
-    from hil_bridge.config import build  # a profile is checked like any config table
-    raw = tomllib.loads(path.read_text())
+    from hil_bridge.config import ConfigError, build  # a profile is checked like any config table
     src = str(path)
+    text = path.read_bytes().decode("utf-8")  # OSError (a directory), UnicodeDecodeError: the caller's
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(src, "(syntax)", f"expected valid TOML: {exc}") from None
 
     def table(kind: str, cls: type) -> dict[str, Any]:
-        out = {n: build(cls, t, f"{kind}.{n}", src) for n, t in raw.get(kind, {}).items()}
+        units = raw.get(kind, {})
+        if not isinstance(units, dict):
+            raise ConfigError(src, kind, f"expected a table of named units ([{kind}.NAME]), got {units!r}")
+        for n, t in units.items():
+            if not isinstance(t, dict):
+                raise ConfigError(src, f"{kind}.{n}", f"expected a table, got {t!r}")
+        out = {n: build(cls, t, f"{kind}.{n}", src) for n, t in units.items()}
         for n, spec in out.items():
             if isinstance(spec, ConverterSpec) and spec.min_v >= spec.max_v:
-                from hil_bridge.config import ConfigError
                 raise ConfigError(src, f"{kind}.{n}.max_v",
                                   f"expected a value above min_v ({spec.min_v}), got {spec.max_v}")
         return out
 
+    for key in ("name", "description"):
+        if not isinstance(raw.get(key, ""), str):
+            raise ConfigError(src, key, f"expected a string, got {raw[key]!r}")
     return BoardProfile(raw.get("name", path.stem), raw.get("description", ""),
                         table("adc", ConverterSpec), table("dac", ConverterSpec), table("pwm", PwmSpec))
 

@@ -12,6 +12,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import sys
 import tomllib
 import types
 import typing
@@ -28,6 +29,21 @@ from hil_bridge.signals import SignalTable
 
 MODES = ("lockstep", "realtime")
 
+MAX_CONTROL_RATE_HZ = 1_000_000
+"""A tick is at least one frame each way and one step of the law. The fastest bare exchange here,
+the unix socket busy-polling on two CPUs, manages about 150 000 round trips a second (``make
+bench``, in the README), so 1 us per tick is already several times beyond what a tick can be
+served at: a higher rate is a typo, not an experiment."""
+MAX_PLANT_RATE_HZ = 100_000_000
+"""10 ns sub-steps: a hundred times finer than the 1 us that resolves switching instants in the
+SAPF configs. At the quadrotor's measured 5 us per RK4 sub-step, finer steps would run more
+than 500 times slower than real time."""
+RECORD_BUDGET_BYTES = 32 * 2**30
+"""The largest run: ticks x record columns (both records) x 8 bytes. Records are written whole
+into the run folder and ``hil report``/``compare``/``export`` read each whole into memory, so
+32 GiB is already more than a bench PC's memory; it admits an hour of the quadrotor (60
+columns) at 10 kHz (16 GiB) and the soak's hour at 1 kHz with room to spare."""
+
 
 class ConfigError(Exception):
     """A configuration problem: ``source: key: expected ...``."""
@@ -40,7 +56,10 @@ class ConfigError(Exception):
 @dataclass(frozen=True)
 class RunSection:
     duration_s: float = field(metadata={"min_exclusive": 0.0})
-    control_rate_hz: int = field(metadata={"min": 1})
+    """Simulated duration (s). At most :data:`RECORD_BUDGET_BYTES` of records: ticks x columns of
+    both records x 8 bytes (about 20 hours of the quadrotor at 1 kHz, 2 at 10 kHz)."""
+    control_rate_hz: int = field(metadata={"min": 1, "max": MAX_CONTROL_RATE_HZ})
+    """Ticks per second (Hz), at most :data:`MAX_CONTROL_RATE_HZ` (1 MHz: 1 us per tick)."""
     name: str = "run"
     mode: str = field(default="lockstep", metadata={"choices": MODES})
     seed: int = field(default=0, metadata={"min": 0})
@@ -65,7 +84,9 @@ class LinkSection:
     endpoint: str = "auto"
     """The endpoint the plant binds and the controller connects to; ``auto`` picks a private path
     per run (for ``hil run``), or ``ipc:///tmp/hil-<run.name>.sock`` (``unix://`` and ``.unix``
-    for transport unix) for one node."""
+    for transport unix) for one node. Checked at load against the transport's grammar
+    (:func:`endpoint_problem`): ``ipc://PATH`` or ``tcp://HOST:PORT`` for zmq, ``unix://PATH`` for
+    unix, pymavlink's strings for mavlink (:func:`hil_bridge.mavlink_links.parse_address`)."""
     timeout_s: float = field(default=2.0, metadata={"min_exclusive": 0.0})
     """A peer silent for this long is lost."""
     connect_timeout_s: float = field(default=15.0, metadata={"min_exclusive": 0.0})
@@ -143,7 +164,8 @@ class NodeSection:
 @dataclass(frozen=True)
 class PlantSection(NodeSection):
     model: str = ""
-    rate_hz: int = field(default=0, metadata={"min": 1})
+    rate_hz: int = field(default=0, metadata={"min": 1, "max": MAX_PLANT_RATE_HZ})
+    """Plant integration rate (Hz), at most :data:`MAX_PLANT_RATE_HZ` (10 ns sub-steps)."""
     parts: Mapping[str, Any] = field(default_factory=dict)
 
     @property
@@ -209,6 +231,10 @@ class Config:
 # Typed building of dataclasses from TOML tables
 
 
+_FLOAT_MAX_INT = int(sys.float_info.max)
+"""An integer above this has no float (``float(10**400)`` overflows)."""
+
+
 def _describe(tp: Any) -> str:
     origin = typing.get_origin(tp)
     if origin is tuple:
@@ -222,7 +248,9 @@ def _describe(tp: Any) -> str:
 
 def _coerce(value: Any, tp: Any, key: str, src: str, base: Any = None) -> Any:
     def bad(expected: str | None = None) -> ConfigError:
-        return ConfigError(src, key, f"expected {expected or _describe(tp)}, got {value!r}")
+        shown = repr(value)
+        shown = shown if len(shown) <= 60 else f"{shown[:40]}... ({len(shown)} characters)"
+        return ConfigError(src, key, f"expected {expected or _describe(tp)}, got {shown}")
 
     if tp is bool:
         if not isinstance(value, bool):
@@ -235,6 +263,8 @@ def _coerce(value: Any, tp: Any, key: str, src: str, base: Any = None) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise bad()
+        if isinstance(value, int) and abs(value) > _FLOAT_MAX_INT:
+            raise bad("a finite number")
         if not math.isfinite(value):
             raise bad("a finite number")
         return float(value)
@@ -347,6 +377,12 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
     if "run" not in raw:
         raise ConfigError(src, "run", "missing section: expected [run] with duration_s and control_rate_hz")
     run = build(RunSection, _section(raw, "run", src), "run", src)
+    for key in ("name", "out_dir"):  # both become parts of file names
+        value = getattr(run, key)
+        is_name = key == "name"
+        if not value or "\0" in value or (is_name and "/" in value):
+            raise ConfigError(src, f"run.{key}", f"expected a non-empty {'file' if is_name else 'folder'} "
+                              f"name without {'/ or ' if is_name else ''}NUL characters, got {value!r}")
     link = build(LinkSection, _section(raw, "link", src), "link", src)
 
     nodes: dict[str, Any] = {}
@@ -367,6 +403,7 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         nodes[name] = dataclasses.replace(section, parts=types.MappingProxyType(parts))
 
     plant, controller = nodes["plant"], nodes["controller"]
+    _check_budget(run, plant.cls, controller.cls, src)
     if "rate_hz" not in _section(raw, "plant", src):
         raise ConfigError(src, "plant.rate_hz", "missing value: expected an integer (Hz)")
     if plant.rate_hz % run.control_rate_hz:
@@ -378,21 +415,19 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
                           f"(1/{run.control_rate_hz} s), got {run.duration_s} s = {ticks:g} ticks")
 
     for direction in ("up", "down"):
-        problem = getattr(link, direction).check()
+        spec = getattr(link, direction)
+        problem = spec.check()
         if problem:
             raise ConfigError(src, f"link.{direction}", f"expected a possible loss model: {problem}")
-    if link.transport == "mavlink" and link.endpoint != "auto":
-        from hil_bridge.link import EndpointError
-        from hil_bridge.mavlink_links import GRAMMAR, parse_address
-        try:
-            parse_address(link.endpoint)
-        except EndpointError:
-            raise ConfigError(src, "link.endpoint",
-                              f"expected auto, {GRAMMAR}; got {link.endpoint!r}") from None
-    if link.transport == "unix" and link.endpoint != "auto" and not (
-            link.endpoint.startswith("unix://") and len(link.endpoint) > len("unix://")):
-        raise ConfigError(src, "link.endpoint", f"expected auto or unix://PATH for transport = \"unix\", "
-                          f"got {link.endpoint!r}")
+        for name in ("delay_s", "jitter_s"):  # a frame held longer than the run never arrives
+            if getattr(spec, name) > run.duration_s:
+                raise ConfigError(src, f"link.{direction}.{name}", f"expected at most run.duration_s "
+                                  f"({run.duration_s:g} s), got {getattr(spec, name):g} s")
+    problem = endpoint_problem(link.transport, link.endpoint) if link.endpoint != "auto" else None
+    if problem:
+        raise ConfigError(src, "link.endpoint", f"expected auto or {problem}; got {link.endpoint!r}")
+    if link.transport == "mavlink":
+        _check_px4_pair(plant, controller, src)
     if link.busy_poll:
         if link.transport != "unix":
             raise ConfigError(src, "link.busy_poll", "expected false: busy polling is for transport = "
@@ -414,6 +449,12 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         profile = load_profile(board.profile)
     except FileNotFoundError as exc:
         raise ConfigError(src, "board.profile", f"expected {exc}") from None
+    except OSError as exc:  # a directory, no permission
+        raise ConfigError(src, "board.profile", f"expected a readable profile TOML file; "
+                          f"{board.profile}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(src, "board.profile", f"expected a UTF-8 profile TOML file; {board.profile}: "
+                          f"byte {exc.object[exc.start]:#04x} at offset {exc.start} is not UTF-8") from None
     plant_cls = plant.cls
     measure, measure_raw = _chains(raw, "measure", MeasureSpec, plant_cls.outputs.names, src)
     command, command_raw = _chains(raw, "command", CommandSpec, plant_cls.inputs.names, src)
@@ -437,6 +478,65 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         resolved["tune"] = {**_plain(tune), "variables": {k: list(v) for k, v in tune.variables.items()}}
     return Config(src, run, link, plant, controller, board, profile, measure, command, warnings, tune,
                   resolved)
+
+
+def endpoint_problem(transport: str, endpoint: str) -> str | None:
+    """What ``endpoint`` should look like for ``transport``, or None if it does.
+
+    zmq: ``ipc://PATH`` or ``tcp://HOST:PORT``; unix: ``unix://PATH``; mavlink: pymavlink's
+    strings (:data:`hil_bridge.mavlink_links.GRAMMAR`). Only the form is checked here; whether
+    the address can be bound is found out when a node starts (exit 5)."""
+    if transport == "mavlink":
+        from hil_bridge.link import EndpointError
+        from hil_bridge.mavlink_links import GRAMMAR, parse_address
+        try:
+            parse_address(endpoint)
+        except EndpointError:
+            return GRAMMAR
+        return None
+    if transport == "unix":
+        ok = endpoint.startswith("unix://") and len(endpoint) > len("unix://")
+        return None if ok else 'unix://PATH for transport = "unix"'
+    if endpoint.startswith("ipc://") and len(endpoint) > len("ipc://"):
+        return None
+    if endpoint.startswith("tcp://"):
+        host, sep, port = endpoint[len("tcp://"):].rpartition(":")
+        if sep and host and port.isdigit() and 0 < int(port) < 65536:
+            return None
+    return 'ipc://PATH or tcp://HOST:PORT (a port in 1-65535) for transport = "zmq"'
+
+
+def record_columns(plant_cls: type, law_cls: type) -> int:
+    """Columns of both records of a run (hil_bridge.runtime's PlantCore and ControllerCore): the
+    clock and timing columns, the plant's state, inputs and extras, the law's inputs,
+    references, outputs and extras."""
+    plant = sum(len(getattr(plant_cls, t)) for t in ("state", "inputs", "extras"))
+    law = sum(len(getattr(law_cls, t, ())) for t in ("inputs", "references", "outputs", "extras"))
+    return 5 + plant + 3 + law
+
+
+def _check_budget(run: RunSection, plant_cls: type, law_cls: type, src: str) -> None:
+    columns = record_columns(plant_cls, law_cls)
+    max_ticks = RECORD_BUDGET_BYTES // (8 * columns)
+    ticks = run.duration_s * run.control_rate_hz  # a float: no overflow whatever the duration
+    if not ticks <= max_ticks:
+        raise ConfigError(src, "run.duration_s", f"expected at most {max_ticks / run.control_rate_hz:.6g} s "
+                          f"at {run.control_rate_hz} Hz ({max_ticks} ticks x {columns} record columns x "
+                          f"8 bytes = the {RECORD_BUDGET_BYTES // 2**30} GiB record budget), "
+                          f"got {run.duration_s:g} s")
+
+
+def _check_px4_pair(plant: PlantSection, controller: ControllerSection, src: str) -> None:
+    """The MAVLink path serves PX4's simulator interface from the plant (``px4_sample``), and our
+    MAVLink controller mixes its law's commands with the law's ``[controller.vehicle]``."""
+    if not hasattr(plant.cls, "px4_sample"):
+        raise ConfigError(src, "plant.model", f"expected a plant that serves PX4 (with px4_sample, such "
+                          f"as multirotor) for transport = \"mavlink\", got {plant.model!r}")
+    vehicle = controller.parts.get("vehicle")
+    if not hasattr(vehicle, "arm_length_m"):
+        raise ConfigError(src, "controller.law", f"expected a law with a [controller.vehicle] table "
+                          f"(arm_length_m) for transport = \"mavlink\", such as quadrotor_pid; "
+                          f"got {controller.law!r}")
 
 
 def lookup(tree: Mapping[str, Any], key: str) -> Any:
@@ -599,9 +699,14 @@ def load(path: str | Path, overrides: Iterable[str] = ()) -> Config:
     """Read, override and check a configuration file."""
     src = str(path)
     try:
-        text = Path(path).read_text()
+        data = Path(path).read_bytes()
     except OSError as exc:
         raise ConfigError(src, "(file)", f"expected a readable TOML file: {exc.strerror}") from None
+    try:
+        text = data.decode("utf-8")  # TOML is UTF-8, whatever the locale
+    except UnicodeDecodeError as exc:
+        raise ConfigError(src, "(file)", f"expected a UTF-8 TOML file: byte {data[exc.start]:#04x} at "
+                          f"offset {exc.start} is not UTF-8") from None
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -10,7 +10,28 @@ import functools
 import importlib
 from importlib.metadata import entry_points
 
+from hil_bridge.interfaces import ControlLaw, PlantModel
+from hil_bridge.signals import SignalTable
+
 GROUPS = {"plant": "hil.plants", "law": "hil.laws"}
+PROTOCOLS: dict[str, type] = {"plant": PlantModel, "law": ControlLaw}
+
+
+def required(kind: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(signal tables, methods) a ``kind`` class must have: read from its protocol in
+    :mod:`hil_bridge.interfaces`, so that the two never disagree."""
+    protocol = PROTOCOLS[kind]
+    tables = tuple(getattr(protocol, "__annotations__", {}))
+    methods = tuple(n for n, v in vars(protocol).items() if not n.startswith("_")
+                    and (callable(v) or isinstance(v, classmethod)) and n not in tables)
+    return tables, methods
+
+
+def missing(kind: str, cls: type) -> list[str]:
+    """What ``cls`` lacks of the ``kind`` protocol: its signal tables and its methods, by name."""
+    tables, methods = required(kind)
+    out = [f"{n} (a SignalTable)" for n in tables if not isinstance(getattr(cls, n, None), SignalTable)]
+    return out + [f"{n}()" for n in methods if not callable(getattr(cls, n, None))]
 
 
 def known(kind: str) -> dict[str, str]:
@@ -41,4 +62,9 @@ def resolve(kind: str, name: str) -> type:
     cls = getattr(module, attr, None)
     if not isinstance(cls, type):
         raise LookupError(f"a class; {module_name!r} has no class {attr!r}")
+    lacks = missing(kind, cls)
+    if lacks:
+        what = "a plant model" if kind == "plant" else "a control law"
+        raise LookupError(f"{what} (hil_bridge.interfaces.{PROTOCOLS[kind].__name__}); {target} "
+                          f"has no {', '.join(lacks)}")
     return cls
