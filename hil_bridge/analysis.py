@@ -6,9 +6,23 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_bridge.records import load_record
+from hil_bridge.config import ConfigError
+from hil_bridge.records import RECORDS, load_record, records_in
 
-RECORDS = ("plant", "controller")
+
+def run_folder(run: Path, needs: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The records of the run folder ``run``; ConfigError naming the folder if it is none (no
+    folder, or no record in it) or lacks a record of ``needs``."""
+    if not run.is_dir():
+        reason = "it does not exist" if not run.exists() else "it is not a folder"
+        raise ConfigError(str(run), "(folder)", f"expected a run folder; {reason}")
+    names = records_in(run)
+    lacking = [n for n in needs if n not in names]
+    if not names or lacking:
+        wanted = (" and " if needs else " or ").join(f"{n}.json" for n in needs or RECORDS)
+        raise ConfigError(str(run), "(folder)", f"expected a run folder holding {wanted}; "
+                          f"it has {', '.join(f'{n}.json' for n in names) or 'no record'}")
+    return names
 
 
 def compare_runs(run_a: Path, run_b: Path) -> tuple[str, bool]:
@@ -16,7 +30,13 @@ def compare_runs(run_a: Path, run_b: Path) -> tuple[str, bool]:
 
     Timing columns (wall clock) are left out: they differ between any two runs. Records of
     different lengths are compared over their common ticks, and the difference is reported.
+    Two runs with no record in common are not identical: there is nothing to compare. A folder
+    that is not a run is a ConfigError.
     """
+    in_a, in_b = run_folder(run_a), run_folder(run_b)
+    if not set(in_a) & set(in_b):
+        return (f"nothing to compare: {run_a} holds {', '.join(in_a)}, {run_b} holds {', '.join(in_b)}; "
+                "not identical"), False
     lines = [f"{'signal':<28}{'max |a-b|':>12}{'rms':>12}"]
     identical = True
     for name in RECORDS:
@@ -49,9 +69,7 @@ def compare_runs(run_a: Path, run_b: Path) -> tuple[str, bool]:
 def export_run(run: Path, fmt: str) -> list[Path]:
     """Write each record of ``run`` as CSV (with a header row) or as one MATLAB .mat per record."""
     written: list[Path] = []
-    for name in RECORDS:
-        if not (run / f"{name}.json").exists():
-            continue
+    for name in run_folder(run):
         rec = load_record(run / name)
         if fmt == "csv":
             path = run / f"{name}.csv"

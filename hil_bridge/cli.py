@@ -44,12 +44,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from hil_bridge.launcher import launch, new_run_dir
     cfg = _load(args, [f"run.mode={args.mode!r}"] if args.mode else [])
-    try:
-        run_dir = new_run_dir(cfg, args.out)
-    except FileExistsError as exc:
-        print(f"hil run: --out: {exc}", file=sys.stderr)
-        return int(Exit.CONFIG)
-    return launch(cfg, run_dir)
+    return launch(cfg, new_run_dir(cfg, args.out))
 
 
 def _node(args: argparse.Namespace, role: str) -> int:
@@ -57,10 +52,18 @@ def _node(args: argparse.Namespace, role: str) -> int:
     from hil_bridge.runtime import run_controller, run_plant
     from hil_bridge.summary import format_summary, summarize
     cfg = _load(args)
+    if args.endpoint:
+        problem = config.endpoint_problem(cfg.link.transport, args.endpoint)
+        if problem:
+            raise config.ConfigError(cfg.source, "--endpoint", f"expected {problem}; got {args.endpoint!r}")
     out = Path(args.out or f"{cfg.run.out_dir}/{cfg.run.name}-{role}")
-    out.mkdir(parents=True, exist_ok=True)
-    if not (out / "config.toml").exists():
-        write_config(cfg, out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if not (out / "config.toml").exists():
+            write_config(cfg, out)
+    except OSError as exc:
+        raise config.ConfigError(cfg.source, "--out" if args.out else "run.out_dir",
+                                 f"expected a folder that can be made; {out}: {exc.strerror}") from None
     endpoint = args.endpoint or auto_endpoint(cfg, private=False)
     node_cfg = cfg.plant if role == "plant" else cfg.controller
     cpu = args.cpu if args.cpu is not None else node_cfg.cpu
@@ -85,11 +88,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from hil_bridge.runtime import simulate
     from hil_bridge.summary import format_summary, summarize
     cfg = _load(args)
-    try:
-        run_dir = new_run_dir(cfg, args.out)
-    except FileExistsError as exc:
-        print(f"hil sim: --out: {exc}", file=sys.stderr)
-        return int(Exit.CONFIG)
+    run_dir = new_run_dir(cfg, args.out)
     write_config(cfg, run_dir)
     outcome = simulate(cfg, run_dir)
     print(format_summary(summarize(run_dir, "offline", cfg.run.control_rate_hz, cfg.run.name, cfg.hash)))

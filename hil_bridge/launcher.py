@@ -16,7 +16,7 @@ from types import FrameType
 import tomli_w
 
 from hil_bridge.clock import PlacementError, check_cpu
-from hil_bridge.config import Config
+from hil_bridge.config import Config, ConfigError
 from hil_bridge.exits import Exit
 from hil_bridge.link import EndpointError, ensure_endpoint_free
 from hil_bridge.mavlink_links import peer_endpoint
@@ -31,20 +31,31 @@ GRACE_S = 3.0
 
 
 def new_run_dir(cfg: Config, out: str | None) -> Path:
-    """``out`` if given (refused if it already holds a run), else a fresh folder under run.out_dir."""
+    """``out`` if given (refused if it already holds a run), else a fresh folder under run.out_dir.
+
+    A folder that cannot be made is a ConfigError naming ``--out`` or ``run.out_dir``."""
     if out is not None:
         path = Path(out)
-        if path.exists() and any(path.iterdir()):
-            raise FileExistsError(f"{path} already holds files; choose an empty or new --out folder")
-        path.mkdir(parents=True, exist_ok=True)
+        try:
+            if path.exists() and any(path.iterdir()):
+                raise ConfigError(cfg.source, "--out", f"expected an empty or new folder; {path} "
+                                  "already holds files")
+            path.mkdir(parents=True, exist_ok=True)
+        except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
+            raise ConfigError(cfg.source, "--out", f"expected a folder that can be made; {path}: "
+                              f"{getattr(exc, 'strerror', None) or exc}") from None
         return path
     stamp = time.strftime("%Y%m%d-%H%M%S")
     base = Path(cfg.run.out_dir) / f"{cfg.run.name}-{stamp}"
     path, n = base, 1
-    while path.exists():
-        n += 1
-        path = base.with_name(f"{base.name}-{n}")
-    path.mkdir(parents=True)
+    try:
+        while path.exists():
+            n += 1
+            path = base.with_name(f"{base.name}-{n}")
+        path.mkdir(parents=True)
+    except OSError as exc:
+        raise ConfigError(cfg.source, "run.out_dir", f"expected a folder where run folders can be made; "
+                          f"{path}: {exc.strerror or exc}") from None
     return path
 
 

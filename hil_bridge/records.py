@@ -122,6 +122,15 @@ def load_record(base: str | Path) -> Record:
     return Record(base.name, columns, tuple(header["units"]), tuple(header.get("timing", ())), data, groups)
 
 
+RECORDS = ("plant", "controller")
+"""The records a run folder may hold, each as ``NAME.json`` and ``NAME.f64``."""
+
+
+def records_in(run: Path) -> tuple[str, ...]:
+    """The names of the records (of :data:`RECORDS`) that the folder ``run`` holds."""
+    return tuple(name for name in RECORDS if (run / f"{name}.json").is_file())
+
+
 class EventLog:
     """``events.jsonl``: one JSON object per line, appended by every process of the run."""
 

@@ -16,7 +16,9 @@ matplotlib.use("Agg")  # files only; no screen needed
 import matplotlib.pyplot as plt
 import numpy as np
 
-from hil_bridge.records import Record, load_record
+from hil_bridge.analysis import run_folder
+from hil_bridge.config import ConfigError
+from hil_bridge.records import RECORDS, Record, load_record
 from hil_bridge.summary import format_summary, summarize
 
 
@@ -142,7 +144,14 @@ def resummarize(run: Path) -> dict[str, Any]:
 
 
 def report(run: Path) -> Iterator[str]:
-    """Yield the summary text, then the path of each plot written into ``run``."""
+    """Yield the summary text, then the path of each plot written into ``run``.
+
+    ``run`` must hold both records and its ``config.toml``; otherwise a ConfigError names the
+    folder and what it lacks, before anything is written."""
+    run_folder(run, needs=RECORDS)
+    if not (run / "config.toml").is_file():
+        raise ConfigError(str(run), "(folder)", "expected a run folder holding config.toml (the run's "
+                          "resolved configuration, written by hil run and hil sim)")
     previous = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
     summary = resummarize(run)
     if "exit" in previous:  # the supervisor's verdict knows more than the node files
