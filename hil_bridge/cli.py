@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from hil_bridge import config
 from hil_bridge.exits import Exit
+from hil_bridge.records import RecordError
 
 
 def _load(args: argparse.Namespace, extra: Sequence[str] = ()) -> config.Config:
@@ -123,6 +125,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from hil_bridge.tune import tune
     cfg = _load(args)
     out = Path(args.out) if args.out else None
+    if out is not None and not (out.parent.is_dir() and os.access(out.parent, os.W_OK)):
+        raise config.ConfigError(cfg.source, "--out", f"expected a file in a writable folder; {out.parent} "
+                                 "is not one")  # checked now: the tuner writes only at its end
     if not cfg.tune.variables:
         raise config.ConfigError(args.config, "tune.variables", "expected at least one decision "
                                  'variable, e.g. "controller.params.x.t_s" = [0.05, 2.0]')
@@ -227,7 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         code: int = args.func(args)
-    except config.ConfigError as exc:
+    except (config.ConfigError, RecordError) as exc:
         print(f"hil {args.command}: {exc}", file=sys.stderr)
         return int(Exit.CONFIG)
     except KeyboardInterrupt:

@@ -108,18 +108,46 @@ def record_rows(base: Path) -> int:
     return data.stat().st_size // (8 * len(json.loads(header.read_text())["columns"]))
 
 
+class RecordError(ValueError):
+    """A record that cannot be read: ``PATH: expected ...`` (a missing file, a corrupt header)."""
+
+
+def _strings(header: dict[str, Any], key: str, path: Path) -> tuple[str, ...]:
+    value = header.get(key, [])
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise RecordError(f"{path}: {key}: expected a list of strings, got {value!r}"[:200])
+    return tuple(value)
+
+
 def load_record(base: str | Path) -> Record:
-    """Load ``base.f64`` with its ``base.json``; a partly written last row is left out."""
+    """Load ``base.f64`` with its ``base.json``; a partly written last row is left out.
+
+    RecordError names the file when either cannot be read or the header is not a record's."""
     base = Path(base)
     if base.suffix in (".f64", ".json"):
         base = base.with_suffix("")
-    header = json.loads(base.with_suffix(".json").read_text())
-    columns = tuple(header["columns"])
-    flat = np.fromfile(base.with_suffix(".f64"), dtype=header.get("dtype", "<f8"))
+    path = base.with_suffix(".json")
+    try:
+        header = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RecordError(f"{path}: expected a record header (JSON): {exc}") from None
+    if not isinstance(header, dict):
+        raise RecordError(f"{path}: expected a record header (a JSON object), got {type(header).__name__}")
+    columns, units = _strings(header, "columns", path), _strings(header, "units", path)
+    if not columns or len(units) != len(columns) or header.get("dtype", "<f8") != "<f8":
+        raise RecordError(f"{path}: expected columns, one unit per column and dtype <f8; got "
+                          f"{len(columns)} columns, {len(units)} units, dtype {header.get('dtype')!r}")
+    try:
+        flat = np.fromfile(base.with_suffix(".f64"), dtype="<f8")
+    except OSError as exc:
+        raise RecordError(f"{base.with_suffix('.f64')}: expected the record's rows: {exc.strerror}") from None
     rows = flat.size // len(columns)
     data = flat[: rows * len(columns)].reshape(rows, len(columns))
-    groups = {k: tuple(v) for k, v in header.get("groups", {}).items()}
-    return Record(base.name, columns, tuple(header["units"]), tuple(header.get("timing", ())), data, groups)
+    groups = header.get("groups", {})
+    if not isinstance(groups, dict):
+        raise RecordError(f"{path}: groups: expected a table of column lists, got {groups!r}"[:200])
+    return Record(base.name, columns, units, _strings(header, "timing", path), data,
+                  {k: _strings(groups, k, path) for k in groups})
 
 
 RECORDS = ("plant", "controller")

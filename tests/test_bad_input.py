@@ -118,6 +118,14 @@ def _plant_only(t: Path) -> Path:
     return t / "plant-only"
 
 
+def _corrupt(t: Path, header: str) -> Path:
+    """A run folder whose plant record has ``header`` for its JSON header."""
+    folder = t / "corrupt"
+    _record(folder, "plant")
+    (folder / "plant.json").write_text(header)
+    return folder
+
+
 NOSUCH = "no-such-run"
 # case: tmp_path -> (the hil arguments, fragments of stderr, a path that must not exist afterwards)
 CliCase = Callable[[Path], tuple[list[str], list[str], Path | None]]
@@ -145,6 +153,17 @@ CLI_CASES: dict[str, CliCase] = {
     "report_of_a_folder_with_one_record": lambda t: (
         ["report", str(_plant_only(t))], [f"{_plant_only(t)}: (folder)", "plant.json and controller.json"],
         None),
+    "export_of_a_record_whose_header_is_not_json": lambda t: (
+        ["export", str(_corrupt(t, "{not json")), "--format", "csv"],
+        [f"{t / 'corrupt' / 'plant.json'}: expected a record header (JSON)"], None),
+    "compare_of_a_record_whose_columns_are_no_list": lambda t: (
+        ["compare", str(_corrupt(t, '{"columns": 5}')), str(t / "corrupt")],
+        [f"{t / 'corrupt' / 'plant.json'}: columns: expected a list of strings"], None),
+    "tune_with_an_out_that_cannot_be_written": lambda t: (
+        ["tune", str(QUAD), "--out", "/dev/null/x.toml", "--set", "run.duration_s=0.01", "--set",
+         'tune.variables={"plant.params.mass_kg"=[0.4,0.5]}', "--set", "tune.iterations=1", "--set",
+         "tune.particles=2", "--set", "tune.workers=1"],
+        [f"{QUAD}: --out: expected a file in a writable folder"], None),
     "plant_with_an_endpoint_of_no_known_scheme": lambda t: (
         ["plant", str(QUAD), "--endpoint", "foo://bar", "--out", str(t / "node")],
         [f"{QUAD}: --endpoint: expected ipc://PATH or tcp://HOST:PORT"], t / "node"),
