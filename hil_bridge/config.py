@@ -425,7 +425,7 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
                                   f"({run.duration_s:g} s), got {getattr(spec, name):g} s")
     problem = endpoint_problem(link.transport, link.endpoint) if link.endpoint != "auto" else None
     if problem:
-        raise ConfigError(src, "link.endpoint", f"expected auto or {problem}; got {link.endpoint!r}")
+        raise ConfigError(src, "link.endpoint", f"expected auto, {problem}; got {link.endpoint!r}")
     if link.transport == "mavlink":
         _check_px4_pair(plant, controller, src)
     if link.busy_poll:
