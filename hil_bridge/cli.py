@@ -149,8 +149,13 @@ def cmd_table(args: argparse.Namespace) -> int:
         config.load(p, args.set)
     if args.with_bench:
         config.load(args.with_bench)
-    for line in table(paths, args.set, Path(args.with_bench) if args.with_bench else None, args.hil,
-                      Path(args.out) if args.out else default_out()):
+    out = Path(args.out) if args.out else default_out()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except (OSError, ValueError) as exc:
+        raise config.ConfigError(str(paths[0]), "--out", f"expected a folder that can be made; {out}: "
+                                 f"{getattr(exc, 'strerror', None) or exc}") from None
+    for line in table(paths, args.set, Path(args.with_bench) if args.with_bench else None, args.hil, out):
         print(line)
     return int(Exit.OK)
 

@@ -164,6 +164,9 @@ CLI_CASES: dict[str, CliCase] = {
          'tune.variables={"plant.params.mass_kg"=[0.4,0.5]}', "--set", "tune.iterations=1", "--set",
          "tune.particles=2", "--set", "tune.workers=1"],
         [f"{QUAD}: --out: expected a file in a writable folder"], None),
+    "table_with_an_out_that_cannot_be_made": lambda t: (
+        ["table", str(QUAD), "--set", "run.duration_s=0.01", "--out", "/dev/null/x"],
+        [f"{QUAD}: --out: expected a folder that can be made; /dev/null/x: Not a directory"], None),
     "plant_with_an_endpoint_of_no_known_scheme": lambda t: (
         ["plant", str(QUAD), "--endpoint", "foo://bar", "--out", str(t / "node")],
         [f"{QUAD}: --endpoint: expected ipc://PATH or tcp://HOST:PORT"], t / "node"),
