@@ -4,12 +4,20 @@ hand-framed).
 The plant side sends HIL_SENSOR, HIL_GPS and HIL_STATE_QUATERNION and receives
 HIL_ACTUATOR_CONTROLS; an autopilot side does the reverse. Decoding goes through pymavlink's
 ``parse_buffer`` (a whole read at a time: per-byte parsing is several times slower). Bytes that
-are not MAVLink, messages that fail their CRC, and messages from another system id are counted
-and dropped, never raised.
+are not MAVLink, messages that fail their CRC or their signature, our own messages sent back to
+us, and messages from another system id are counted and dropped, never raised. A UDP datagram
+is parsed on its own: a message left partial at its end is dropped with it.
+
+Signing: pymavlink 2.4.50 enters a signed message's timestamp into its replay window before it
+checks the signature, so a single message signed with another key (or a real one with its
+timestamp pushed to 2^48 - 2) would make every later message look replayed. The parser here
+checks the signature first (:class:`SignatureFirst`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
 import time
 from collections import Counter
@@ -48,12 +56,36 @@ def load_signing_key(path: str) -> bytes:
     return key
 
 
+SIGNATURE_BYTES = 6
+"""MAVLink 2 signing: the signature is the first 6 bytes of sha256(secret + header + payload +
+CRC + link id + timestamp), the message's last 6 bytes."""
+
+
+class SignatureFirst(mavlink2.MAVLink):  # type: ignore[misc]
+    """pymavlink's parser, with a signature checked before its timestamp counts."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        """False for a signature that does not match; otherwise pymavlink's check (the replay
+        window of the stream (link id, system, component), then its timestamp stored)."""
+        expected = hashlib.sha256(self.signing.secret_key + bytes(msgbuf[:-SIGNATURE_BYTES])).digest()
+        if not hmac.compare_digest(expected[:SIGNATURE_BYTES], bytes(msgbuf[-SIGNATURE_BYTES:])):
+            return False
+        ok: bool = super().check_signature(msgbuf, srcSystem, srcComponent)
+        return ok
+
+
 class MavlinkCodec:
-    """Packs our messages and parses the peer's, for one (system, component) identity."""
+    """Packs our messages and parses the peer's, for one (system, component) identity.
+
+    ``counters`` (each dropped message counted once): ``bad_crc_or_garbage`` (bytes that are not
+    MAVLink, a failed CRC), ``bad_signature``, ``own`` (our own identity: a message of ours sent
+    back), ``foreign`` (not ``peer_system_id``), ``unknown`` (a message id the common dialect
+    lacks), ``truncated`` (a datagram that ended inside a message), ``undecodable``.
+    """
 
     def __init__(self, system_id: int = 1, component_id: int = 1, peer_system_id: int | None = None,
                  signing_key: bytes | None = None) -> None:
-        self.mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav = SignatureFirst(None, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True  # resynchronise on garbage instead of raising
         self.peer_system_id = peer_system_id
         self.counters: Counter[str] = Counter()
@@ -96,21 +128,37 @@ class MavlinkCodec:
         return bytes(msg.pack(self.mav))
 
     # -- receiving ---------------------------------------------------------------------------
-    def parse(self, data: bytes) -> list[Any]:
-        """Every whole message in ``data`` (partial ones wait for the next call)."""
-        errors_before = self.mav.total_receive_errors
+    def _restart(self) -> None:
+        """Forget any partial message: the next byte starts a new one."""
+        mav = self.mav
+        mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, mavlink2.HEADER_LEN_V1 + 2
+
+    def parse(self, data: bytes, datagram: bool = False) -> list[Any]:
+        """Every whole, valid message in ``data``. From a stream (TCP, serial) a partial message
+        waits for the next call; a datagram (UDP) holds whole messages, so what is left partial
+        at its end is dropped and counted (``truncated``)."""
+        mav = self.mav
         try:
-            msgs = self.mav.parse_buffer(data) or []
-        except mavlink2.MAVError:
+            msgs = mav.parse_buffer(data) or []
+        except mavlink2.MAVError:  # not raised with robust parsing; kept as a last guard
             self.counters["undecodable"] += 1
-            return []
-        self.counters["bad_crc_or_garbage"] += self.mav.total_receive_errors - errors_before
+            msgs = []
+            self._restart()
+        if datagram and mav.buf_len():
+            self.counters["truncated"] += 1
+            self._restart()
         out = []
+        own = (mav.srcSystem, mav.srcComponent)
         for m in msgs:
-            if m.get_type() == "BAD_DATA":
+            kind = m.get_type()
+            if kind == "BAD_DATA":
                 self.counters["bad_signature" if "signature" in str(m.reason) else "bad_crc_or_garbage"] += 1
+            elif (m.get_srcSystem(), m.get_srcComponent()) == own:
+                self.counters["own"] += 1
             elif self.peer_system_id is not None and m.get_srcSystem() != self.peer_system_id:
                 self.counters["foreign"] += 1
+            elif kind.startswith("UNKNOWN_"):
+                self.counters["unknown"] += 1
             else:
                 out.append(m)
         return out

@@ -2,15 +2,19 @@
 
 - ``tcp:HOST:PORT`` (or ``tcpin:HOST:PORT``): PX4 SITL's link. The simulator side (our plant)
   listens and accepts one connection; the autopilot side connects, retrying as PX4 does.
-- ``udpin:HOST:PORT``: bind and listen. The peer is whoever sends first, and answers go back to
-  it, so a simulator on ``udpin`` waits for the autopilot's first datagram (its heartbeat).
-- ``udpout:HOST:PORT``: send to HOST:PORT from a free local port and read the answers there.
+- ``udpin:HOST:PORT``: bind and listen. The peer is the sender of the first datagram that held a
+  valid message (its heartbeat; see :meth:`UdpLink.bind`): from then on, only its datagrams are
+  read and only it is answered. Until then nothing is sent.
+- ``udpout:HOST:PORT``: send to HOST:PORT from a free local port and read the answers there,
+  only those that come from HOST:PORT.
 - ``DEVICE`` or ``DEVICE,BAUD`` (``/dev/ttyACM0,921600``): a serial port, for HITL with a flight
   controller on USB or a UART. The baud rate defaults to 921600, PX4's HITL rate over USB.
 
-UDP and serial go through pymavlink's own ``mavudp`` and ``mavserial`` (with pyserial); framing,
-checks and counting stay in :class:`hil_bridge.mavlink.MavlinkCodec`. Every link reads with a
-timeout (``select`` on its descriptor) so that a stop request or a silent peer is noticed.
+Serial goes through pymavlink's ``mavserial`` (with pyserial). UDP is a plain socket here:
+pymavlink's ``mavudp`` answers every address that ever sent it a datagram. Framing, checks and
+counting stay in :class:`hil_bridge.mavlink.MavlinkCodec`; what a link drops itself (datagrams
+from another address) it counts in ``counters``. Every link reads with a timeout (``select`` on
+its descriptor) so that a stop request or a silent peer is noticed.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import select
 import socket
 import time
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
@@ -77,22 +82,22 @@ def peer_endpoint(endpoint: str) -> str:
 class ByteLink:
     """A bidirectional byte stream with a receive timeout."""
 
+    datagrams = False
+    """Whether each read is one whole datagram (UDP) rather than a piece of a stream."""
+
     def __init__(self, fd: int, send: Any, recv: Any, close: Any) -> None:
         self._fd, self._send, self._recv, self._close = fd, send, recv, close
-        self._first = b""
+        self.counters: Counter[str] = Counter()
+        """What the link dropped before any parsing (UDP: ``foreign`` datagrams)."""
 
-    def unread(self, data: bytes) -> None:
-        """Hand ``data`` out again as the next read."""
-        self._first = data + self._first
+    def bind(self) -> None:
+        """The last read held a valid message from the peer (a stream has one peer already)."""
 
     def send(self, data: bytes) -> None:
         self._send(data)
 
     def recv(self, timeout_s: float) -> bytes | None:
         """What arrived within ``timeout_s`` (None: nothing); b"" when the peer closed."""
-        if self._first:
-            first, self._first = self._first, b""
-            return first
         ready, _, _ = select.select([self._fd], [], [], max(timeout_s, 0.0))
         if not ready:
             return None
@@ -121,26 +126,86 @@ def _tcp(sock: socket.socket, peer: str) -> ByteLink:
     return ByteLink(sock.fileno(), send, recv, sock.close)
 
 
-def _mavfile(address: Address) -> Any:
+class UdpLink(ByteLink):
+    """One UDP socket and one peer address. Datagrams from any other address are counted
+    (``foreign``) and dropped unread; answers go to the peer alone. ``udpout``: the peer is
+    the address sent to. ``udpin``: there is none until :meth:`bind`, and until then nothing
+    is sent (counted ``unsent``)."""
+
+    datagrams = True
+
+    def __init__(self, sock: socket.socket, peer: tuple[str, int] | None, who: str) -> None:
+        super().__init__(sock.fileno(), None, None, sock.close)
+        self.sock, self.peer, self.who = sock, peer, who
+        self.sender: tuple[str, int] | None = None
+        """The address of the last datagram read."""
+
+    def bind(self) -> None:
+        """Take the sender of the last datagram read as the peer, if there is none yet."""
+        if self.peer is None:
+            self.peer = self.sender
+
+    def send(self, data: bytes) -> None:
+        if self.peer is None:
+            self.counters["unsent"] += 1
+            return
+        try:
+            self.sock.sendto(data, self.peer)
+        except OSError:  # refused (ICMP from an earlier datagram) or no buffer: UDP loses it
+            self.counters["send_failed"] += 1
+
+    def recv(self, timeout_s: float) -> bytes | None:
+        """One datagram from the peer within ``timeout_s``, or None."""
+        ready, _, _ = select.select([self._fd], [], [], max(timeout_s, 0.0))
+        if not ready:
+            return None
+        try:
+            data, sender = self.sock.recvfrom(65536)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return None
+        except OSError as exc:
+            raise PeerLost(f"the {self.who} is gone ({exc.strerror})") from None
+        if self.peer is not None and sender != self.peer:
+            self.counters["foreign"] += 1
+            return None
+        if not data:
+            self.counters["truncated"] += 1
+            return None
+        self.sender = sender
+        return data
+
+
+def _udp(address: Address, peer: str) -> UdpLink:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        if address.kind == "udpin":
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((address.host, address.port))
+            target = None
+        else:
+            host = "127.0.0.1" if address.host in ("0.0.0.0", "") else address.host
+            target = (socket.gethostbyname(host), address.port)
+            sock.bind(("0.0.0.0", 0))
+    except OSError as exc:
+        sock.close()
+        raise EndpointError(f"cannot open {address}: {exc.strerror or exc}") from None
+    sock.setblocking(False)
+    return UdpLink(sock, target, peer)
+
+
+def _serial(address: Address, peer: str) -> ByteLink:
     from pymavlink import mavutil
     try:
-        if address.kind == "serial":
-            return mavutil.mavserial(address.device, baud=address.baud)
-        return mavutil.mavudp(f"{address.host}:{address.port}", input=address.kind == "udpin")
-    except Exception as exc:  # pyserial's SerialException, OSError from bind: say which endpoint
+        f = mavutil.mavserial(address.device, baud=address.baud)
+    except Exception as exc:  # pyserial's SerialException: say which endpoint
         raise EndpointError(f"cannot open {address}: {exc}") from None
 
-
-def _wrap(f: Any, address: Address, peer: str) -> ByteLink:
     def recv() -> bytes | None:
         try:
             data = f.recv(65536)
         except Exception as exc:  # pyserial: "device reports readiness to read but returned no data"
             raise PeerLost(f"the {peer} is gone from {address} ({exc})") from None
-        if data:
-            return bytes(data)
-        # UDP: a datagram that was refused or not for us; serial: the device hung up.
-        return None if address.kind != "serial" else b""
+        return bytes(data) if data else b""  # nothing from a readable device: it hung up
 
     return ByteLink(f.fd, lambda data: f.write(data), recv, f.close)
 
@@ -148,8 +213,9 @@ def _wrap(f: Any, address: Address, peer: str) -> ByteLink:
 def open_link(endpoint: str, side: str, connect_timeout_s: float, stop: Any) -> ByteLink:
     """The link of ``side`` ("simulator": our plant; "autopilot": our controller, or PX4).
 
-    TCP: the simulator listens, the autopilot connects. UDP on ``udpin``: the link is up with
-    the peer's first datagram. Serial and ``udpout``: up at once. Gives up (PeerLost) after
+    TCP: the simulator listens, the autopilot connects. UDP on ``udpin``: the link is up when
+    the first datagram is waiting (the caller binds its sender once it held a valid message).
+    Serial and ``udpout``: up at once. Gives up (PeerLost) after
     ``connect_timeout_s``, and stops (Interrupted) when ``stop.set`` is raised.
     """
     address = parse_address(endpoint)
@@ -189,17 +255,15 @@ def open_link(endpoint: str, side: str, connect_timeout_s: float, stop: Any) -> 
             except OSError:
                 check(f"{peer} listening")
                 time.sleep(0.05)
-    f = _mavfile(address)
-    link = _wrap(f, address, peer)
-    if address.kind != "udpin":
+    if address.kind == "serial":
+        return _serial(address, peer)
+    link = _udp(address, peer)
+    if address.kind == "udpout":
         return link
     try:
-        while True:  # the first datagram names the peer that answers go to
+        while not select.select([link.sock], [], [], 0.2)[0]:
             check(f"{peer} sent anything")
-            data = link.recv(0.2)
-            if data:
-                link.unread(data)
-                return link
     except BaseException:
-        f.close()
+        link.close()
         raise
+    return link

@@ -4,8 +4,11 @@ autopilot's side, so the path PX4 takes is flown end to end without PX4.
 The plant listens on TCP (PX4 connects as the client, to port 4560 + instance), or serves the
 link over UDP or a serial port (HITL; see :mod:`hil_bridge.mavlink_links`). Each step it
 sends HIL_STATE_QUATERNION, HIL_GPS (at ``gps_rate_hz``) and HIL_SENSOR, the trigger. Until the
-first HIL_ACTUATOR_CONTROLS it free-runs, paced at real time. From then on it is in lockstep:
-it waits for the answer whose ``time_usec`` equals the step's, then advances one step. Every
+first valid HIL_ACTUATOR_CONTROLS it free-runs, paced at real time, for at most
+``link.connect_timeout_s``; a run that never reaches lockstep fails (exit 3). From then on it
+is in lockstep: it waits for the answer whose ``time_usec`` equals the step's, then advances
+one step. Our controller, in turn, answers only the next step's HIL_SENSOR: the message's time
+is the peer's word, the lockstep step is ours. Every
 message both ways goes into ``mavlink.tlog`` (pymavlink's log format: a big-endian microsecond
 timestamp, then the message), which ``mavlogdump.py`` reads.
 """
@@ -15,7 +18,8 @@ from __future__ import annotations
 import math
 import struct
 import time
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -71,6 +75,10 @@ class Tlog:
 class MavStream:
     """One MAVLink link (TCP, UDP or serial), every message both ways logged."""
 
+    LATE_READS = 64
+    """Reads still made once the deadline has passed, while data is waiting (a flood cannot keep
+    a caller past its deadline for longer)."""
+
     def __init__(self, link: ByteLink, codec: MavlinkCodec, tlog: Tlog, stop: StopFlag, peer: str) -> None:
         self.link, self.codec, self.tlog, self.stop, self.peer = link, codec, tlog, stop, peer
         self.pending: list[Any] = []
@@ -81,26 +89,50 @@ class MavStream:
             self.tlog.write(m)
 
     def next(self, deadline_ns: int) -> Any | None:
-        """The next message, or None when the deadline passes."""
+        """The next message, or None when the deadline has passed and nothing more is waiting
+        (what had already arrived is still read: a loop that runs late does not skip it)."""
+        late = 0
         while not self.pending:
             if self.stop.set:
                 raise Interrupted("interrupted")
             remaining = (deadline_ns - time.monotonic_ns()) / NS_PER_S
             if remaining <= 0:
-                return None
-            data = self.link.recv(min(remaining, 0.2))
+                late += 1
+                if late > self.LATE_READS:
+                    return None
+            data = self.link.recv(min(max(remaining, 0.0), 0.2))
             if data is None:
+                if remaining <= 0:
+                    return None
                 continue
             if not data:
                 raise PeerLost(f"the {self.peer} closed the connection")
-            for m in self.codec.parse(data):
+            msgs = self.codec.parse(data, datagram=self.link.datagrams)
+            if msgs:
+                self.link.bind()  # UDP: the first sender of a valid message is the peer
+            for m in msgs:
                 self.tlog.write(bytes(m.get_msgbuf()))
                 self.pending.append(m)
         return self.pending.pop(0)
 
+    def counters(self) -> dict[str, int]:
+        """Everything dropped, by the link and by the codec, each message once."""
+        return dict(self.codec.counters + self.link.counters)
+
+
+def signing_hint(counters: Counter[str]) -> str:
+    """Why no message was valid, when the counters tell."""
+    if counters["bad_signature"]:
+        return (f"; {counters['bad_signature']} messages had a bad signature (do both ends read the "
+                "same key from link.signing_key_file?)")
+    return ""
+
 
 def _shell(role: str, cfg: Config, out_dir: Path, cpu: int, loop: Any, rec: Recorder,
-           on_fault: Any) -> Outcome:
+           on_fault: Callable[[str], dict[str, Any]]) -> Outcome:
+    """Start-up, the loop, and its end: every end recorded in events and node.json. A fault
+    (``on_fault`` returns what the safe state is, for the ``safe_state`` event) or any other
+    exception (``crashed``, exit 1) also puts the node in its safe state."""
     events, out, stop = start_node(role, cfg, out_dir, cpu)
     if out.code == int(Exit.CONFIG):
         rec.close()
@@ -113,11 +145,11 @@ def _shell(role: str, cfg: Config, out_dir: Path, cpu: int, loop: Any, rec: Reco
         out.completed()
     except (PeerLost, Interrupted, EndpointError, Diverged) as exc:
         out.code, out.reason = exc.exit_code, str(exc)
-        on_fault(out.reason)
+        events.emit("safe_state", reason=out.reason, **on_fault(out.reason))
         events.emit("stopped", reason=out.reason, tick=out.ticks)
     except Exception as exc:  # a crash is recorded as one, with the actuators made safe
         events.emit("crashed", reason=out.crashed(exc), tick=out.ticks)
-        on_fault(out.reason)
+        events.emit("safe_state", reason=out.reason, **on_fault(out.reason))
     finally:
         tlog.close()
         rec.close()
@@ -147,9 +179,10 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                                               signing_key=signing_key(cfg)), tlog, stop, "autopilot")
         x, u = state["x"], model.safe_input()
         codec = stream.codec
-        lockstep = False
+        lockstep_from: int | None = None  # the step lockstep began at
         t0 = time.perf_counter()
         start_ns = time.monotonic_ns()
+        free_run_ns = int(cfg.link.connect_timeout_s * NS_PER_S)  # PX4 boots before it answers
         try:
             paced = cfg.run.mode == "realtime"
             for k in range(cfg.run.ticks):
@@ -165,9 +198,12 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                                              sensor["mag_frd_gauss"], sensor["abs_pressure_hpa"],
                                              sensor["pressure_alt_m"], sensor["temperature_c"]))
                 sent = time.monotonic_ns()
+                if lockstep_from is None and sent - start_ns > free_run_ns:
+                    raise PeerLost(f"no HIL_ACTUATOR_CONTROLS within {cfg.link.connect_timeout_s:g} s of "
+                                   f"free-running: lockstep never reached{signing_hint(codec.counters)}")
                 stream.send(*msgs)
                 # Free-run: wait at most until the next step's wall time. Lockstep: for this answer.
-                if lockstep:
+                if lockstep_from is not None:
                     deadline = sent + int(cfg.link.timeout_s * NS_PER_S)
                 else:
                     deadline = start_ns + (k + 1) * NS_PER_S // rate
@@ -175,20 +211,26 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 while answer is None:
                     m = stream.next(deadline)
                     if m is None:
-                        if lockstep:
+                        if lockstep_from is not None:
                             raise PeerLost(f"no HIL_ACTUATOR_CONTROLS for step {k} within "
                                            f"{cfg.link.timeout_s:g} s")
                         break
                     if m.get_type() != "HIL_ACTUATOR_CONTROLS":
                         continue
-                    if lockstep and m.time_usec != t_usec:
-                        codec.counters["stale" if m.time_usec < t_usec else "early"] += 1
+                    if m.time_usec > t_usec:  # the answer to a step not sent yet
+                        codec.counters["early"] += 1
+                        continue
+                    if lockstep_from is not None and m.time_usec < t_usec:
+                        # Answers to steps sent while free-running, after the first one took us
+                        # into lockstep, are expected; an older lockstep step's answer is stale.
+                        lockstep_usec = lockstep_from * 1_000_000 // rate
+                        codec.counters["free_run" if m.time_usec <= lockstep_usec else "stale"] += 1
                         continue
                     answer = m
                 if answer is not None:  # (in lockstep there always is one, or we raised)
-                    if not lockstep:
+                    if lockstep_from is None:
                         events.emit("lockstep", tick=k)
-                    lockstep = True
+                        lockstep_from = k
                     u = model.from_px4(list(answer.controls[:4]))
                 core.inbound(k, u)  # free-running without an answer: the last command holds
                 rtt = time.monotonic_ns() - sent if answer is not None else -1
@@ -197,13 +239,18 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 x = core.advance(x, timeline, k)
                 state["x"], state["tick"] = x, k + 1
                 out.ticks = k + 1
+            if lockstep_from is None:  # every step ran and none was answered: not a completed run
+                raise PeerLost(f"lockstep never reached: no valid HIL_ACTUATOR_CONTROLS in {cfg.run.ticks} "
+                               f"steps{signing_hint(codec.counters)}")
         finally:
             out.wall_s = time.perf_counter() - t0
-            out.frames = dict(codec.counters)
+            out.frames = stream.counters()
             conn.close()  # PX4's clock is ours: closing is how it learns we stopped
 
-    def on_fault(reason: str) -> None:
-        rec.write(core.row(state["tick"], state["x"], model.safe_input()))
+    def on_fault(reason: str) -> dict[str, Any]:
+        safe = model.safe_input()
+        rec.write(core.row(state["tick"], state["x"], safe))
+        return {"inputs": dict(zip(model.inputs.names, safe))}
 
     return _shell("plant", cfg, out_dir, cpu, loop, rec, on_fault)
 
@@ -256,10 +303,20 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
         stream = MavStream(link, codec, tlog, stop, "simulator")
         stream.send(stream.codec.heartbeat())  # once over TCP, as PX4 does
         # A datagram sent before the simulator's UDP socket or serial port is open is lost, and a
-        # simulator on udpin learns its peer from the first one: repeat the heartbeat every 0.2 s
-        # until the simulator speaks.
+        # simulator on udpin learns its peer from the first valid one: repeat the heartbeat every
+        # 0.2 s until the simulator speaks.
         hello = parse_address(endpoint).kind != "tcp"
         latest = None
+        expected: int | None = None  # the step we answer next; None until the first one
+
+        def step_of(time_usec: int) -> int | None:
+            """The step a message's time names, if it names one of this run's steps, and it is
+            the next one: lockstep advances one step per answer (before the first answer, the
+            simulator may be free-running at any step)."""
+            k = round(time_usec * rate / 1_000_000)
+            on_grid = k * 1_000_000 // rate == time_usec and 0 <= k < cfg.run.ticks
+            return k if on_grid and (expected is None or k == expected) else None
+
         t0 = time.perf_counter()
         try:
             while out.ticks < cfg.run.ticks:
@@ -271,27 +328,35 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
                     if m is None and hello:
                         stream.send(stream.codec.heartbeat())
                 if m is None:
-                    raise PeerLost(f"no HIL_SENSOR within {wait_s:g} s")
+                    raise PeerLost(f"no HIL_SENSOR within {wait_s:g} s{signing_hint(codec.counters)}")
                 hello = False
                 kind = m.get_type()
+                if kind not in ("HIL_STATE_QUATERNION", "HIL_SENSOR"):
+                    continue
+                tick = step_of(m.time_usec)
+                if tick is None:  # HIL_SENSOR's time is untrusted: it would set our tick count
+                    codec.counters["bad_time"] += 1
+                    continue
                 if kind == "HIL_STATE_QUATERNION":
                     latest = m
-                if kind != "HIL_SENSOR" or latest is None:
+                    continue
+                if latest is None or latest.time_usec != m.time_usec:
+                    codec.counters["no_state"] += 1  # the simulator sends the step's state first
                     continue
                 begin = time.monotonic_ns()
-                tick = round(m.time_usec * rate / 1_000_000)
                 u, row = core.step(tick, measurement_from_state(latest, home))
                 stream.send(stream.codec.hil_actuator_controls(m.time_usec, mixer(u), armed=True))
                 row[2] = time.monotonic_ns() - begin
                 rec.write(row)
+                expected = tick + 1
                 out.ticks = tick + 1
         finally:
             out.wall_s = time.perf_counter() - t0
-            out.frames = dict(stream.codec.counters)
+            out.frames = stream.counters()
             link.close()
 
-    def on_fault(reason: str) -> None:
-        pass
+    def on_fault(reason: str) -> dict[str, Any]:
+        return {"outputs": "no further commands"}
 
     return _shell("controller", cfg, out_dir, cpu, loop, rec, on_fault)
 

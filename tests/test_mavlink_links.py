@@ -72,9 +72,10 @@ def test_our_controller_flies_our_plant_over_udp(tmp_path: Path) -> None:
     plant, ctrl = load_record(run / "plant"), load_record(run / "controller")
     assert len(plant) == 1000 and len(ctrl) >= 999 and plant["z"][-1] > 1.0
     frames = json.loads((run / "plant.node.json").read_text())["frames"]
-    # Answers to the steps sent while free-running, before the first answer arrived, come late
-    # and are counted as stale (over TCP too); nothing else is dropped.
-    assert set(frames) <= {"bad_crc_or_garbage", "stale"} and not frames.get("bad_crc_or_garbage")
+    # The steps before the controller's first heartbeat have no peer to go to (unsent); answers
+    # to steps sent while free-running, arriving once the first took the plant into lockstep, are
+    # no fault (free_run, not stale); nothing else is dropped.
+    assert set(frames) <= {"unsent", "free_run"}
 
 
 def key_file(path: Path) -> Path:

@@ -86,9 +86,9 @@ def test_the_autopilot_disappearing_stops_the_plant(tmp_path: Path, procs: Proce
 
 
 def test_garbage_and_foreign_systems_on_the_port_are_counted(tmp_path: Path, procs: Processes) -> None:
-    """No autopilot answers: the plant free-runs (paced at real time) for its 0.5 s and counts
-    what arrived instead: bytes that are not MAVLink, a message whose CRC fails, and a heartbeat
-    from system 42."""
+    """No autopilot answers: the plant free-runs (paced at real time) for its 0.5 s, counts
+    what arrived instead (bytes that are not MAVLink, a message whose CRC fails, a heartbeat
+    from system 42), and fails: lockstep was never reached."""
     port, out = free_port(), tmp_path / "plant"
     plant = procs.start("plant", str(MAV), "--endpoint", f"tcp:127.0.0.1:{port}", "--out", str(out),
                         "--set", "run.duration_s=0.5")
@@ -104,11 +104,11 @@ def test_garbage_and_foreign_systems_on_the_port_are_counted(tmp_path: Path, pro
     corrupted[12] ^= 0xFF  # a payload byte: the CRC no longer matches
     with sock:
         sock.sendall(bytes(range(0, 0xFD)) + bytes(corrupted) + MavlinkCodec(42, 1).heartbeat())
-        plant.communicate(timeout=30)
-    assert plant.returncode == 0
+        _, err = plant.communicate(timeout=30)
+    assert plant.returncode == 3 and "lockstep never reached" in err
     frames = json.loads((out / "plant.node.json").read_text())["frames"]
     assert frames.get("foreign") == 1 and frames.get("bad_crc_or_garbage", 0) >= 2
-    assert len(load_record(out / "plant")) == 125  # every step ran, motors off, on the ground
+    assert len(load_record(out / "plant")) == 125 + 1  # every step (motors off), then the safe state
 
 
 def px4_like_autopilot(port: int, steps: int, thrust: float) -> list[int]:
