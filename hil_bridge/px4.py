@@ -213,7 +213,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                     if m is None:
                         if lockstep_from is not None:
                             raise PeerLost(f"no HIL_ACTUATOR_CONTROLS for step {k} within "
-                                           f"{cfg.link.timeout_s:g} s")
+                                           f"{cfg.link.timeout_s:g} s{signing_hint(codec.counters)}")
                         break
                     if m.get_type() != "HIL_ACTUATOR_CONTROLS":
                         continue

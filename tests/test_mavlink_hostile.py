@@ -255,12 +255,12 @@ def test_the_free_run_phase_gives_up_after_the_start_up_timeout(tmp_path: Path, 
     after link.connect_timeout_s of free-running without an answer."""
     port, out = free_port(), tmp_path / "plant"
     plant = procs.start("plant", str(MAV), "--endpoint", f"tcp:127.0.0.1:{port}", "--out", str(out),
-                        "--set", "run.duration_s=600.0", "--set", "link.connect_timeout_s=1.0")
+                        "--set", "run.duration_s=600.0", "--set", "link.connect_timeout_s=2.0")
     with tcp_autopilot(port) as sock:
         mav = autopilot_mav()
         sock.sendall(bytes(mav.heartbeat_encode(2, 0, 0, 0, 4).pack(mav)))
         _, err = plant.communicate(timeout=30)
-    assert plant.returncode == 3 and "no HIL_ACTUATOR_CONTROLS within 1 s" in err
+    assert plant.returncode == 3 and "no HIL_ACTUATOR_CONTROLS within 2 s" in err
     assert "lockstep" in node(out)["reason"]
 
 
