@@ -26,7 +26,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
-from hil_bridge.link import EndpointError, Interrupted, PeerLost
+from hil_bridge.link import WAIT_SLICE_S, EndpointError, Interrupted, PeerLost
 
 GRAMMAR = ("tcp:HOST:PORT, tcpin:HOST:PORT, udpin:HOST:PORT, udpout:HOST:PORT, or a serial device "
            "DEVICE[,BAUD] such as /dev/ttyACM0,921600")
@@ -236,7 +236,7 @@ def open_link(endpoint: str, side: str, connect_timeout_s: float, stop: Any) -> 
         except OSError as exc:
             raise EndpointError(f"cannot listen on {endpoint}: {exc.strerror}") from None
         server.listen(1)
-        server.settimeout(0.2)
+        server.settimeout(WAIT_SLICE_S)
         try:
             while True:
                 check(f"{peer} connected")
@@ -251,7 +251,7 @@ def open_link(endpoint: str, side: str, connect_timeout_s: float, stop: Any) -> 
         target = (address.host if address.host != "0.0.0.0" else "127.0.0.1", address.port)
         while True:  # PX4 retries its connection too
             try:
-                return _tcp(socket.create_connection(target, timeout=1.0), peer)
+                return _tcp(socket.create_connection(target, timeout=WAIT_SLICE_S), peer)
             except OSError:
                 check(f"{peer} listening")
                 time.sleep(0.05)
@@ -261,7 +261,7 @@ def open_link(endpoint: str, side: str, connect_timeout_s: float, stop: Any) -> 
     if address.kind == "udpout":
         return link
     try:
-        while not select.select([link.sock], [], [], 0.2)[0]:
+        while not select.select([link.sock], [], [], WAIT_SLICE_S)[0]:
             check(f"{peer} sent anything")
     except BaseException:
         link.close()

@@ -37,7 +37,7 @@ from hil_bridge.frames import (
     frd_to_flu,
     rotation_from_quaternion,
 )
-from hil_bridge.link import EndpointError, Interrupted, PeerLost
+from hil_bridge.link import WAIT_SLICE_S, EndpointError, Interrupted, PeerLost
 from hil_bridge.mavlink import MavlinkCodec, load_signing_key, px4_motor_order
 from hil_bridge.mavlink_links import ByteLink, open_link, parse_address
 from hil_bridge.records import EventLog, Recorder
@@ -100,7 +100,7 @@ class MavStream:
                 late += 1
                 if late > self.LATE_READS:
                     return None
-            data = self.link.recv(min(max(remaining, 0.0), 0.2))
+            data = self.link.recv(min(max(remaining, 0.0), WAIT_SLICE_S))
             if data is None:
                 if remaining <= 0:
                     return None
