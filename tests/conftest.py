@@ -14,10 +14,20 @@ from pathlib import Path
 
 import msgpack
 import pytest
+from hypothesis import HealthCheck, settings
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
 QUAD = CONFIGS / "quadrotor-pid.toml"
+
+# Property-based tests (tests/test_fuzz.py): the same examples on every run and every machine
+# (derandomize, no example database), a bounded number of them, and never a wall-clock deadline
+# (CI runs on a loaded machine). HYPOTHESIS_PROFILE=deep searches further, with fresh randomness.
+settings.register_profile("ci", derandomize=True, database=None, max_examples=300, deadline=None,
+                          suppress_health_check=[HealthCheck.too_slow], print_blob=False)
+settings.register_profile("deep", max_examples=20_000, deadline=None, database=None,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def hil(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:

@@ -1,0 +1,417 @@
+"""Property-based tests (Hypothesis) of everything that reads untrusted input: the frame codec, the
+handshake, the MAVLink parser and the config loader.
+
+The property is the same everywhere: hostile input gives a usable result or the project's own,
+counted or named refusal, never another exception. Examples are generated deterministically (the
+``ci`` profile in conftest.py); ``HYPOTHESIS_PROFILE=deep`` searches much further.
+
+Properties that today's code breaks because of a known item of issue 12 are marked ``xfail`` with
+``strict=True`` and the item: the mark comes off with the fix.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import socket
+import struct
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import pytest
+import zmq
+from hypothesis import Phase, assume, example, given, settings
+from hypothesis import strategies as st
+
+from conftest import QUAD
+from hil_bridge import config
+from hil_bridge.codec import Codec, Frame, FrameError
+from hil_bridge.constants import SCHEMA_VERSION
+from hil_bridge.link import HandshakeError, Interrupted, Link, PeerLost, UnixLink
+from hil_bridge.signals import SignalTable
+
+FRAME_REASONS = frozenset({"undecodable", "length", "schema", "non_finite"})
+"""What :meth:`Codec.decode` may refuse a frame as (the plant's summary counts each)."""
+
+U64 = 2**64 - 1
+I64_MIN = -(2**63)
+
+
+def bits_to_float(bits: int) -> float:
+    value: float = struct.unpack("<d", struct.pack("<Q", bits))[0]
+    return value
+
+
+def float_bits(values: tuple[float, ...] | list[float]) -> bytes:
+    return struct.pack(f"<{len(values)}d", *values)
+
+
+# Every finite float64, drawn both by value (Hypothesis favours edge cases: -0.0, the smallest
+# subnormal, the largest finite) and by bit pattern (uniform over the encoding).
+finite_floats = st.one_of(st.floats(allow_nan=False, allow_infinity=False),
+                          st.integers(0, U64).map(bits_to_float).filter(math.isfinite))
+# NaN with any sign and payload, and both infinities.
+non_finite_floats = st.one_of(
+    st.sampled_from([math.inf, -math.inf, math.nan]),
+    st.tuples(st.integers(0, 1), st.integers(1, 2**52 - 1)).map(
+        lambda sp: bits_to_float((sp[0] << 63) | (0x7FF << 52) | sp[1])))
+
+
+def decoded(codec: Codec, raw: bytes) -> Frame | dict[str, Any] | str:
+    """What ``codec`` makes of ``raw``: a checked Frame, a control dict, or the reason it gives.
+
+    Any exception but FrameError propagates, and fails the test that called this."""
+    try:
+        out = codec.decode(raw)
+    except FrameError as exc:
+        assert exc.reason in FRAME_REASONS, exc.reason
+        return exc.reason
+    if isinstance(out, Frame):  # whatever passes is usable as it is
+        assert type(out.tick) is int and out.tick >= 0
+        assert all(type(v) is int for v in (out.due, out.send_ns, out.echo_ns))
+        assert len(out.values) == codec.n and all(map(math.isfinite, out.values))
+        return out
+    assert isinstance(out, dict) and isinstance(out.get("type"), str)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# 1. The frame codec
+
+
+@st.composite
+def valid_frames(draw: st.DrawFn) -> tuple[int, tuple[int, int, int, int], list[float]]:
+    n = draw(st.integers(0, 24))
+    header = (draw(st.integers(0, U64)), draw(st.integers(I64_MIN, U64)),
+              draw(st.integers(I64_MIN, U64)), draw(st.integers(I64_MIN, U64)))
+    return n, header, draw(st.lists(finite_floats, min_size=n, max_size=n))
+
+
+@given(valid_frames())
+@example((3, (0, 0, 0, 0), [-0.0, 5e-324, -2.2250738585072014e-308]))   # signed zero, subnormals
+@example((2, (U64, I64_MIN, U64, 0), [1.7976931348623157e308, 1.7976931348623157e308]))  # sum overflows
+def test_round_trip_is_exact_bit_for_bit(frame: tuple[int, tuple[int, int, int, int], list[float]]) -> None:
+    n, (tick, due, send_ns, echo_ns), values = frame
+    codec = Codec(n)
+    out = codec.decode(codec.encode(tick, due, send_ns, echo_ns, values))
+    assert isinstance(out, Frame)
+    assert (out.tick, out.due, out.send_ns, out.echo_ns) == (tick, due, send_ns, echo_ns)
+    assert float_bits(out.values) == float_bits(values)
+
+
+@given(valid_frames(), st.data())
+def test_nan_and_inf_are_refused_as_non_finite(frame: tuple[int, tuple[int, int, int, int], list[float]],
+                                              data: st.DataObject) -> None:
+    n, header, values = frame
+    assume(n > 0)
+    spots = data.draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=n))
+    for i in spots:
+        values[i] = data.draw(non_finite_floats)
+    codec = Codec(n)
+    with pytest.raises(FrameError) as info:
+        codec.decode(codec.encode(*header, values))
+    assert info.value.reason == "non_finite"
+
+
+@given(st.integers(0, 16), st.binary(max_size=512))
+def test_any_bytes_are_a_frame_a_control_message_or_a_counted_refusal(n: int, raw: bytes) -> None:
+    decoded(Codec(n), raw)
+
+
+# msgpack values of every kind, nested: what a peer speaking msgpack, but not our protocol, sends.
+msgpack_values = st.recursive(
+    st.none() | st.booleans() | st.integers(I64_MIN, U64) | st.floats() | st.text(max_size=20)
+    | st.binary(max_size=40) | st.builds(msgpack.ExtType, st.integers(0, 127), st.binary(max_size=8)),
+    lambda inner: st.lists(inner, max_size=7) | st.dictionaries(
+        st.text(max_size=8) | st.binary(max_size=8) | st.integers(I64_MIN, U64), inner, max_size=5),
+    max_leaves=20)
+# Frame-shaped arrays: six fields, each either plausible or anything.
+frame_like = st.tuples(
+    st.sampled_from([SCHEMA_VERSION, SCHEMA_VERSION + 1, 0, -1, True, 1.0]) | msgpack_values,
+    st.integers(-5, 10) | msgpack_values, st.integers(-5, 10) | msgpack_values,
+    st.integers(I64_MIN, U64) | msgpack_values, st.integers(I64_MIN, U64) | msgpack_values,
+    st.integers(0, 40).map(lambda k: bytes(k)) | msgpack_values).map(list)
+control_like = st.dictionaries(st.sampled_from(["type", "schema", "reason", "role"]) | st.text(max_size=6),
+                               st.sampled_from(["hello", "bye", SCHEMA_VERSION]) | msgpack_values,
+                               max_size=5)
+
+
+@given(st.integers(0, 6), msgpack_values | frame_like | control_like)
+def test_any_msgpack_value_is_a_frame_a_control_message_or_a_counted_refusal(n: int, value: Any) -> None:
+    decoded(Codec(n), msgpack.packb(value))
+
+
+@given(valid_frames(), st.data())
+def test_truncated_frames_and_extra_bytes_are_undecodable(
+        frame: tuple[int, tuple[int, int, int, int], list[float]], data: st.DataObject) -> None:
+    n, header, values = frame
+    codec = Codec(n)
+    raw = codec.encode(*header, values)
+    cut = data.draw(st.integers(0, len(raw) - 1), label="cut")
+    assert decoded(codec, raw[:cut]) == "undecodable"
+    extra = data.draw(st.binary(min_size=1, max_size=64), label="extra")
+    assert decoded(codec, raw + extra) == "undecodable"
+
+
+@given(valid_frames(), st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), min_size=1,
+                                max_size=6), st.binary(max_size=8), st.binary(max_size=8))
+def test_mutated_frames_never_crash(frame: tuple[int, tuple[int, int, int, int], list[float]],
+                                    flips: list[tuple[int, int]], before: bytes, after: bytes) -> None:
+    n, header, values = frame
+    codec = Codec(n)
+    raw = bytearray(codec.encode(*header, values))
+    for where, byte in flips:
+        raw[where % len(raw)] = byte
+    decoded(codec, before + bytes(raw) + after)
+
+
+# ------------------------------------------------------------------------------------------------
+# 2. The handshake: a plant Link, and a hostile sender on a real socket of the same transport
+
+PLANT_RX = SignalTable.of(("f", "N"))
+"""What the plant expects (and the controller sends)."""
+PLANT_TX = SignalTable.of(("a", "m"), ("b", "m/s"))
+SHARED = {"run": {"seed": 1, "duration_s": 2.0}, "link": {"timeout_s": 1.0}}
+HASH = "h1"
+SENTINEL = b"\xc1 end of the hostile messages"
+"""Sent after every hostile sequence: 0xc1 is no msgpack type, so the plant counts it undecodable."""
+LINK_REASONS = FRAME_REASONS | {"early", "stale", "foreign", "unexpected", "unauthenticated"}
+TRANSPORTS = pytest.mark.parametrize("transport", ["zmq", "unix"])
+NO_SHRINK = (Phase.explicit, Phase.reuse, Phase.generate)
+"""For the properties marked xfail: today's first counterexample is enough, and shrinking it costs
+seconds. Take this off with the mark, to see the smallest counterexample of a regression."""
+
+
+def link_section(transport: str) -> config.LinkSection:
+    """Short waits: a stop request or an idle socket is noticed within 20 ms."""
+    return config.load(QUAD, ["link.heartbeat_s=0.02", "link.connect_timeout_s=5.0", "link.timeout_s=1.0",
+                              f"link.transport={transport!r}"]).link
+
+
+LINK_CFG = {t: link_section(t) for t in ("zmq", "unix")}
+
+
+@pytest.fixture(scope="module")
+def sockets_dir() -> Iterator[Path]:
+    """A private directory (mode 0700) for the examples' socket files; short, for AF_UNIX's limit."""
+    with tempfile.TemporaryDirectory(prefix="hil-fuzz-", dir="/tmp") as d:
+        yield Path(d)
+
+
+def observed(base: type[Link]) -> type[Link]:
+    """``base`` as it is, except that it notes each message it reads, and when it reads the sentinel."""
+
+    class Observed(base):  # type: ignore[valid-type,misc]
+        seen = 0
+        saw_sentinel = False
+
+        def _recv_raw(self, deadline_ns: int | None) -> tuple[bytes, bytes] | None:
+            got = super()._recv_raw(deadline_ns)
+            if got is not None:
+                self.seen += 1
+                self.saw_sentinel = self.saw_sentinel or got[1] == SENTINEL
+            return got
+
+    return Observed
+
+
+OBSERVED = {"zmq": observed(Link), "unix": observed(UnixLink)}
+
+
+class Hostile:
+    """A process that is not the controller, on the plant's endpoint: a DEALER, or a connection
+    to the unix transport's listening socket."""
+
+    def __init__(self, transport: str, endpoint: str) -> None:
+        self.transport = transport
+        if transport == "zmq":
+            self.ctx = zmq.Context()
+            self.sock = self.ctx.socket(zmq.DEALER)
+            self.sock.connect(endpoint)
+        else:
+            self.conn = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            self.conn.connect(endpoint[len("unix://"):])
+
+    def send(self, message: bytes | list[bytes]) -> None:
+        if self.transport == "zmq":
+            self.sock.send_multipart(message) if isinstance(message, list) else self.sock.send(message)
+        else:  # a packet socket has no parts: the parts arrive as one message
+            self.conn.send(b"".join(message) if isinstance(message, list) else message)
+
+    def close(self) -> None:
+        if self.transport == "zmq":
+            self.sock.close(linger=0)
+            self.ctx.term()
+        else:
+            self.conn.close()
+
+
+@contextlib.contextmanager
+def plant_and_hostile(transport: str, where: Path,
+                      cfg: config.LinkSection | None = None) -> Iterator[tuple[Any, Hostile, str]]:
+    endpoint = f"{'ipc' if transport == 'zmq' else 'unix'}://{where / uuid.uuid4().hex[:10]}"
+    plant = OBSERVED[transport]("plant", endpoint, cfg or LINK_CFG[transport], rx=PLANT_RX, tx=PLANT_TX)
+    hostile = Hostile(transport, endpoint)
+    try:
+        yield plant, hostile, endpoint
+    finally:
+        hostile.close()
+        plant.close(linger_ms=0)
+
+
+def pack(message: dict[str, Any]) -> bytes:
+    packed: bytes = msgpack.packb(message)
+    return packed
+
+
+# msgpack values such as a config holds (str keys: a bytes key is its own test below).
+plain_values = st.recursive(
+    st.none() | st.booleans() | st.integers(I64_MIN, U64) | st.floats() | st.text(max_size=12)
+    | st.binary(max_size=12),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=12)
+tables = (st.sampled_from([PLANT_RX.to_wire(), PLANT_TX.to_wire(), [], [["f", "mN"]], [["f"]], "f"])
+          | plain_values)
+
+
+@st.composite
+def hellos(draw: st.DrawFn, perfect: bool = True) -> bytes:
+    """A hello from the wrong role, with the wrong tables or config; ``perfect``: or a right one."""
+    hello = {"type": "hello", "schema": SCHEMA_VERSION,
+             "role": draw(st.sampled_from(["controller", "plant", ""]) | plain_values),
+             "sends": draw(tables), "expects": draw(tables),
+             "config_hash": draw(st.sampled_from([HASH, "h2"]) | plain_values),
+             "config": draw(st.sampled_from([SHARED, {"run": {"seed": 2}}, {}]) | plain_values)}
+    right = (hello["role"] == "controller" and hello["sends"] == PLANT_RX.to_wire()
+             and hello["expects"] == PLANT_TX.to_wire() and hello["config_hash"] == HASH)
+    assume(perfect or not right)
+    for key in draw(st.lists(st.sampled_from(list(hello)[2:]), max_size=2, unique=True)):
+        del hello[key]
+    return pack(hello)
+
+
+control_kinds = st.sampled_from(["welcome", "reject", "heartbeat", "bye", "hello"]) | st.text(max_size=8)
+other_controls = st.builds(lambda kind, fields: pack({"type": kind, "schema": SCHEMA_VERSION, **fields}),
+                           control_kinds, st.dictionaries(st.text(max_size=8), plain_values, max_size=3))
+other_schemas = st.builds(lambda kind, schema: pack({"type": kind, "schema": schema}), control_kinds,
+                          plain_values.filter(lambda s: s != SCHEMA_VERSION))
+data_frames = st.builds(lambda n, tick, schema: msgpack.packb([schema, tick, tick, 0, 0, bytes(8 * n)]),
+                        st.integers(0, 3), st.integers(0, 10), st.sampled_from([SCHEMA_VERSION, 2]))
+
+
+def hostile_messages(perfect_hello: bool) -> st.SearchStrategy[list[bytes | list[bytes]]]:
+    """Sequences of hostile messages; none empty (the unix transport's empty datagram has its own
+    test below)."""
+    one = st.one_of(st.binary(min_size=1, max_size=120), data_frames, other_controls, other_schemas,
+                    hellos(perfect=perfect_hello),
+                    st.builds(lambda r: pack({"type": "bye", "schema": SCHEMA_VERSION, "reason": r}),
+                              plain_values),
+                    st.lists(st.binary(min_size=1, max_size=20), min_size=2, max_size=3))  # multi-part
+    return st.lists(one, max_size=12)
+
+
+@TRANSPORTS
+@settings(max_examples=60)
+@given(messages=hostile_messages(perfect_hello=True))
+def test_hostile_messages_in_the_handshake_raise_only_link_errors(
+        transport: str, sockets_dir: Path, messages: list[bytes | list[bytes]]) -> None:
+    """Whatever a foreign sender sends first, the plant's handshake ends with a documented
+    LinkError (or with a peer joined), and every counter it keeps is a known reason."""
+    with plant_and_hostile(transport, sockets_dir) as (plant, hostile, _):
+        plant.stop = lambda: plant.saw_sentinel  # the sentinel read: every message before it was too
+        for m in messages:
+            hostile.send(m)
+        hostile.send(SENTINEL)
+        with contextlib.suppress(HandshakeError, PeerLost, Interrupted):
+            plant.handshake(SHARED, HASH)
+        assert set(plant.counters) <= LINK_REASONS, plant.counters
+
+
+@pytest.mark.xfail(strict=True, reason="issue 12 item 9: unauthenticated messages are fatal during the "
+                   "handshake, and control messages of other types are dropped uncounted")
+@TRANSPORTS
+@settings(max_examples=60, phases=NO_SHRINK)
+@given(messages=hostile_messages(perfect_hello=False))
+def test_every_hostile_message_in_the_handshake_is_counted_and_none_is_fatal(
+        transport: str, sockets_dir: Path, messages: list[bytes | list[bytes]]) -> None:
+    with plant_and_hostile(transport, sockets_dir) as (plant, hostile, _):
+        plant.stop = lambda: plant.saw_sentinel
+        for m in messages:
+            hostile.send(m)
+        hostile.send(SENTINEL)
+        with pytest.raises(Interrupted):  # only the test's own stop ends this handshake
+            plant.handshake(SHARED, HASH)
+        assert sum(plant.counters.values()) == plant.seen == len(messages) + 1, plant.counters
+
+
+@pytest.mark.xfail(strict=True, reason="issue 12 item 9: unauthenticated messages are fatal during the "
+                   "handshake")
+@TRANSPORTS
+@settings(max_examples=60, phases=NO_SHRINK)
+@given(messages=hostile_messages(perfect_hello=False))
+def test_the_real_controller_joins_after_any_hostile_messages(
+        transport: str, sockets_dir: Path, messages: list[bytes | list[bytes]]) -> None:
+    with plant_and_hostile(transport, sockets_dir) as (plant, hostile, endpoint):
+        errors: list[BaseException] = []
+
+        def plant_side() -> None:
+            try:
+                plant.handshake(SHARED, HASH)
+            except BaseException as exc:
+                errors.append(exc)
+
+        side = threading.Thread(target=plant_side)
+        side.start()
+        try:
+            for m in messages:
+                hostile.send(m)
+            hostile.send(SENTINEL)
+            end = time.monotonic() + 5
+            while not plant.saw_sentinel and side.is_alive() and time.monotonic() < end:
+                time.sleep(0.002)
+            assert side.is_alive(), f"the plant stopped before the controller came: {errors}"
+            ctrl = (UnixLink if transport == "unix" else Link)(
+                "controller", endpoint, LINK_CFG[transport], rx=PLANT_TX, tx=PLANT_RX,
+                stop=lambda: not side.is_alive())
+            try:
+                ctrl.handshake(SHARED, HASH)
+            finally:
+                ctrl.close(linger_ms=0)
+        finally:
+            side.join(timeout=10)
+        assert not errors and plant.joined
+
+
+@TRANSPORTS
+@pytest.mark.xfail(strict=True, reason="found by these tests: first_difference sorts a peer's config keys "
+                   "with its own, so a config with a bytes key (msgpack bin) raises TypeError")
+def test_a_hello_whose_config_has_a_bytes_key_is_refused_not_a_crash(transport: str,
+                                                                     sockets_dir: Path) -> None:
+    with plant_and_hostile(transport, sockets_dir) as (plant, hostile, _):
+        plant.stop = lambda: plant.saw_sentinel
+        hostile.send(pack({"type": "hello", "schema": SCHEMA_VERSION, "role": "controller",
+                           "sends": PLANT_RX.to_wire(), "expects": PLANT_TX.to_wire(),
+                           "config_hash": "h2", "config": {b"run": 1}}))
+        hostile.send(SENTINEL)
+        with contextlib.suppress(HandshakeError, Interrupted):
+            plant.handshake(SHARED, HASH)
+
+
+@pytest.mark.xfail(strict=True, reason="found by these tests: the unix transport reads an empty datagram "
+                   "as the end of the connection, and drops it and all that follow uncounted")
+def test_an_empty_datagram_on_the_unix_transport_is_counted(sockets_dir: Path) -> None:
+    cfg = dataclasses.replace(LINK_CFG["unix"], connect_timeout_s=0.5)  # today: waits for it
+    with plant_and_hostile("unix", sockets_dir, cfg) as (plant, hostile, _):
+        plant.stop = lambda: plant.saw_sentinel
+        for m in (b"", b"\x00", SENTINEL):
+            hostile.send(m)
+        with pytest.raises(Interrupted):
+            plant.handshake(SHARED, HASH)
+        assert plant.counters == {"undecodable": 3}
