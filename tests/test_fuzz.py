@@ -35,6 +35,7 @@ from hil_bridge import config
 from hil_bridge.codec import Codec, Frame, FrameError
 from hil_bridge.constants import SCHEMA_VERSION
 from hil_bridge.link import HandshakeError, Interrupted, Link, PeerLost, UnixLink
+from hil_bridge.mavlink import MavlinkCodec
 from hil_bridge.signals import SignalTable
 
 FRAME_REASONS = frozenset({"undecodable", "length", "schema", "non_finite"})
@@ -415,3 +416,130 @@ def test_an_empty_datagram_on_the_unix_transport_is_counted(sockets_dir: Path) -
         with pytest.raises(Interrupted):
             plant.handshake(SHARED, HASH)
         assert plant.counters == {"undecodable": 3}
+
+
+# ------------------------------------------------------------------------------------------------
+# 3. The MAVLink parser
+
+MAV_REASONS = frozenset({"undecodable", "bad_crc_or_garbage", "bad_signature", "foreign"})
+KEY, OTHER_KEY = bytes(range(32)), bytes(range(1, 33))
+MAGIC = (0xFD, 0xFE)
+"""MAVLink 2 and 1 start bytes."""
+
+
+def autopilot(key: bytes | None = None) -> MavlinkCodec:
+    return MavlinkCodec(1, 1, signing_key=key)  # our controller side: system 1, component 1
+
+
+def simulator(key: bytes | None = None) -> MavlinkCodec:
+    return MavlinkCodec(1, 51, peer_system_id=1, signing_key=key)  # the PX4 plant's codec (px4.py)
+
+
+@st.composite
+def mav_messages(draw: st.DrawFn, sender: MavlinkCodec | None = None) -> bytes:
+    """One valid message of those the two sides exchange, packed by ``sender``."""
+    mav = sender or autopilot()
+    t = draw(st.integers(0, 2**63 - 1))
+    f = st.floats(-1e6, 1e6, allow_nan=False)
+    kind = draw(st.sampled_from(["actuators", "heartbeat", "sensor"]))
+    if kind == "actuators":
+        return mav.hil_actuator_controls(t, draw(st.lists(f, min_size=0, max_size=16)), draw(st.booleans()))
+    if kind == "heartbeat":
+        return mav.heartbeat()
+    v = draw(st.lists(f, min_size=12, max_size=12))
+    return mav.hil_sensor(t, v[0:3], v[3:6], v[6:9], v[9], v[10], v[11])
+
+
+def chunked(data: bytes, cuts: list[int]) -> list[bytes]:
+    points = sorted({c % (len(data) + 1) for c in cuts} | {0, len(data)})
+    return [data[a:b] for a, b in zip(points, points[1:])]
+
+
+def parse_all(codec: MavlinkCodec, chunks: list[bytes]) -> list[Any]:
+    """Every message ``codec`` returns for ``chunks``, checked to be a usable pymavlink message."""
+    out = []
+    for c in chunks:
+        got = codec.parse(c)
+        assert isinstance(got, list)
+        for m in got:
+            assert m.get_type() != "BAD_DATA" and m.get_srcSystem() == 1
+        out.extend(got)
+    assert set(codec.counters) <= MAV_REASONS, codec.counters
+    return out
+
+
+@given(st.binary(max_size=600), st.lists(st.integers(0, 600), max_size=8), st.booleans())
+def test_any_byte_stream_in_any_chunking_gives_messages_or_counted_drops(
+        data: bytes, cuts: list[int], signed: bool) -> None:
+    parse_all(simulator(KEY if signed else None), chunked(data, cuts))
+
+
+@given(st.lists(mav_messages(), min_size=1, max_size=4), st.lists(st.integers(0, 10**4), max_size=8))
+def test_valid_messages_are_found_whole_in_any_chunking(messages: list[bytes], cuts: list[int]) -> None:
+    stream = b"".join(messages)
+    found = parse_all(simulator(), chunked(stream, cuts))
+    assert [bytes(m.get_msgbuf()) for m in found] == messages
+
+
+no_magic = st.binary(max_size=200).map(lambda b: bytes(x for x in b if x not in MAGIC))
+
+
+@given(no_magic, mav_messages(), st.binary(max_size=200), st.lists(st.integers(0, 10**4), max_size=6))
+def test_a_message_in_garbage_is_still_found(before: bytes, message: bytes, after: bytes,
+                                             cuts: list[int]) -> None:
+    """Garbage that holds no start byte cannot hide a message; whatever follows it cannot either."""
+    found = parse_all(simulator(), chunked(before + message + after, cuts))
+    assert bytes(found[0].get_msgbuf()) == message
+
+
+@pytest.mark.xfail(strict=True, reason="issue 12 item 10: one parser serves every datagram, so a datagram "
+                   "with a partial message (e.g. fd ff) swallows the next real one")
+@settings(phases=NO_SHRINK)
+@given(st.binary(min_size=1, max_size=40), mav_messages())
+def test_a_garbage_datagram_does_not_hide_the_next_one(garbage: bytes, message: bytes) -> None:
+    codec = simulator()
+    parse_all(codec, [garbage])  # one datagram, then the next: parsed each on its own
+    found = parse_all(codec, [message])
+    assert [bytes(m.get_msgbuf()) for m in found] == [message]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 12 item 10: each bad message is counted twice")
+@settings(phases=NO_SHRINK)
+@given(mav_messages(), st.data())
+def test_a_corrupted_message_is_counted_once(message: bytes, data: st.DataObject) -> None:
+    where = data.draw(st.integers(10, len(message) - 1))  # past the header: payload and checksum
+    bad = bytearray(message)
+    bad[where] ^= data.draw(st.integers(1, 255))
+    codec = simulator()
+    assert parse_all(codec, [bytes(bad)]) == []
+    assert sum(codec.counters.values()) == 1, codec.counters
+
+
+@given(st.data())
+def test_a_message_signed_with_another_key_is_refused(data: st.DataObject) -> None:
+    codec = simulator(KEY)
+    assert parse_all(codec, [data.draw(mav_messages(autopilot(OTHER_KEY)))]) == []
+    assert codec.counters["bad_signature"] >= 1
+
+
+@pytest.mark.xfail(strict=True, reason="issue 12 item 10: pymavlink stores the signing timestamp before it "
+                   "checks the signature, so a forged message poisons the replay window")
+@settings(phases=NO_SHRINK)
+@given(st.integers(1, 2**48 - 2), st.data())
+def test_a_forged_message_does_not_lock_the_real_sender_out(ahead: int, data: st.DataObject) -> None:
+    sender = autopilot(KEY)
+    forger = autopilot(OTHER_KEY)
+    forger.mav.signing.timestamp = min(2**48 - 2, sender.mav.signing.timestamp + ahead)
+    codec = simulator(KEY)
+    assert parse_all(codec, [data.draw(mav_messages(forger))]) == []
+    real = data.draw(mav_messages(sender))
+    assert [bytes(m.get_msgbuf()) for m in parse_all(codec, [real])] == [real]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 12 item 10: the plant accepts its own messages replayed to it")
+@settings(phases=NO_SHRINK)
+@given(st.data())
+def test_the_plant_refuses_its_own_messages(data: st.DataObject) -> None:
+    codec = simulator(KEY)
+    own = data.draw(mav_messages(codec))
+    assert parse_all(codec, [own]) == []
