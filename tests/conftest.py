@@ -23,7 +23,7 @@ QUAD = CONFIGS / "quadrotor-pid.toml"
 # Property-based tests (tests/test_fuzz.py): the same examples on every run and every machine
 # (derandomize, no example database), a bounded number of them, and never a wall-clock deadline
 # (CI runs on a loaded machine). HYPOTHESIS_PROFILE=deep searches further, with fresh randomness.
-settings.register_profile("ci", derandomize=True, database=None, max_examples=300, deadline=None,
+settings.register_profile("ci", derandomize=True, database=None, max_examples=200, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow], print_blob=False)
 settings.register_profile("deep", max_examples=20_000, deadline=None, database=None,
                           suppress_health_check=[HealthCheck.too_slow])

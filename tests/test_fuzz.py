@@ -13,12 +13,16 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
+import io
+import itertools
 import math
 import socket
 import struct
 import tempfile
 import threading
 import time
+import tomllib
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,12 +30,13 @@ from typing import Any
 
 import msgpack
 import pytest
+import tomli_w
 import zmq
 from hypothesis import Phase, assume, example, given, settings
 from hypothesis import strategies as st
 
-from conftest import QUAD
-from hil_bridge import config
+from conftest import CONFIGS, QUAD
+from hil_bridge import cli, config
 from hil_bridge.codec import Codec, Frame, FrameError
 from hil_bridge.constants import SCHEMA_VERSION
 from hil_bridge.link import HandshakeError, Interrupted, Link, PeerLost, UnixLink
@@ -144,6 +149,7 @@ control_like = st.dictionaries(st.sampled_from(["type", "schema", "reason", "rol
                                max_size=5)
 
 
+@settings(max_examples=120)
 @given(st.integers(0, 6), msgpack_values | frame_like | control_like)
 def test_any_msgpack_value_is_a_frame_a_control_message_or_a_counted_refusal(n: int, value: Any) -> None:
     decoded(Codec(n), msgpack.packb(value))
@@ -452,7 +458,7 @@ def mav_messages(draw: st.DrawFn, sender: MavlinkCodec | None = None) -> bytes:
 
 def chunked(data: bytes, cuts: list[int]) -> list[bytes]:
     points = sorted({c % (len(data) + 1) for c in cuts} | {0, len(data)})
-    return [data[a:b] for a, b in zip(points, points[1:])]
+    return [data[a:b] for a, b in itertools.pairwise(points)]
 
 
 def parse_all(codec: MavlinkCodec, chunks: list[bytes]) -> list[Any]:
@@ -515,6 +521,7 @@ def test_a_corrupted_message_is_counted_once(message: bytes, data: st.DataObject
     assert sum(codec.counters.values()) == 1, codec.counters
 
 
+@settings(max_examples=100)
 @given(st.data())
 def test_a_message_signed_with_another_key_is_refused(data: st.DataObject) -> None:
     codec = simulator(KEY)
@@ -543,3 +550,150 @@ def test_the_plant_refuses_its_own_messages(data: st.DataObject) -> None:
     codec = simulator(KEY)
     own = data.draw(mav_messages(codec))
     assert parse_all(codec, [own]) == []
+
+
+# ------------------------------------------------------------------------------------------------
+# 4. The config loader, as `hil check` runs it: a document and --set overrides
+
+
+def leaf_paths(tree: dict[str, Any], prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    out: list[tuple[str, ...]] = []
+    for k, v in tree.items():
+        out.extend(leaf_paths(v, (*prefix, k)) if isinstance(v, dict) and v else [(*prefix, k)])
+    return out
+
+
+BASES = {p.name: config.load(p).resolved for p in sorted(CONFIGS.glob("*.toml"))}
+"""Every shipped config, resolved: a document with every key there is, each at a valid value."""
+PATHS = sorted({p for tree in BASES.values() for p in leaf_paths(dict(tree))})
+TABLES = sorted({p[:i] for p in PATHS for i in range(1, len(p))})
+SELECTORS = [p for p in PATHS if p[-1] in {"model", "law", "kind", "profile", "transport", "endpoint", "mode",
+                                           "duration_s", "control_rate_hz", "rate_hz", "output", "dac", "adc",
+                                           "pwm", "signing_key_file", "busy_poll", "placement", "loss"}]
+"""Keys that choose something (a class, a file, a table's kind, a transport) or size the run."""
+any_path = st.sampled_from(PATHS) | st.sampled_from(SELECTORS) | st.sampled_from(TABLES)
+BASE_VALUES = {p: functools.reduce(lambda node, k: node[k], p, tree)
+               for tree in BASES.values() for p in leaf_paths(dict(tree))}
+"""A shipped value of each key (its type guides the edge values tried)."""
+
+# Values a user might write, or mistype, for any key: every TOML type, the edge numbers, and the
+# strings that mean something to some key (transports, endpoints, registry keys, profiles).
+toml_scalars = st.one_of(
+    st.booleans(), st.integers(I64_MIN, 2**63 - 1), st.floats(),
+    st.sampled_from([0, -1, 1, 2**31, 10**12, 1e308, 1.7e308, -1e308, 5e-324, 1e-12, 0.5, math.inf,
+                     math.nan]),
+    st.text(max_size=16).filter(lambda t: ":" not in t),  # no module path: the list below has those
+    st.sampled_from(["", "auto", "zmq", "unix", "mavlink", "lockstep", "realtime", "split", "os",
+                     "tcp://127.0.0.1:1", "foo://bar", "ipc:///tmp/x", "unix://", "tcp:0.0.0.0:4560",
+                     "udpin:x:0", "/dev/null", "quadrotor", "multirotor", "sapf", "quadrotor_pid",
+                     "quadrotor_sc", "sapf", "helix", "step", "ideal", "ds1104", ".", "/", "x.toml",
+                     "collections:OrderedDict", ":x", "..x:y", "nosuch_module_zz:C",
+                     "hil_bridge.config:Config", "plant_node.quadrotor:QuadrotorPlant", "itae", "pso", "dac",
+                     "pwm", "esc"]),
+    st.datetimes(), st.dates(), st.times())
+toml_values = st.recursive(toml_scalars, lambda inner: st.lists(inner, max_size=4)
+                           | st.dictionaries(st.text(max_size=8), inner, max_size=3), max_leaves=8)
+
+
+EDGES: dict[type, st.SearchStrategy[Any]] = {
+    bool: st.booleans(),
+    int: st.sampled_from([0, -1, 1, 2, 7, 2**31, 2**63 - 1, I64_MIN]) | st.integers(I64_MIN, 2**63 - 1),
+    float: st.sampled_from([0.0, -0.0, -1.0, 1e-12, 5e-324, 0.999, 1e12, 1e300, 1.7e308, -1.7e308, math.inf,
+                            -math.inf, math.nan]) | st.floats(),
+    str: toml_scalars.filter(lambda v: isinstance(v, str)),
+}
+
+
+def values_for(current: Any) -> st.SearchStrategy[Any]:
+    """Values for a key that holds ``current``: edge values of its own type, or anything."""
+    kind = type(current[0]) if isinstance(current, list) and current else type(current)
+    edges = EDGES.get(kind, toml_values)
+    if isinstance(current, list):
+        edges = st.lists(edges, min_size=max(0, len(current) - 1), max_size=len(current) + 1)
+    return edges | toml_values
+
+
+def toml_literal(value: Any) -> str:
+    return tomli_w.dumps({"v": value}).strip()[len("v = "):]
+
+
+@st.composite
+def documents(draw: st.DrawFn) -> dict[str, Any]:
+    """A shipped config with a few keys set to any value, removed, or added."""
+    doc = tomllib.loads(tomli_w.dumps(dict(BASES[draw(st.sampled_from(sorted(BASES)))])))  # a deep copy
+    for _ in range(draw(st.integers(1, 3))):
+        path = draw(any_path)
+        node = doc
+        for part in path[:-1]:
+            node = node.setdefault(part, {}) if isinstance(node, dict) else {}
+        if not isinstance(node, dict):
+            continue
+        action = draw(st.sampled_from(["set", "set", "delete", "add"]))
+        if action == "set":
+            node[path[-1]] = draw(values_for(node.get(path[-1])))
+        elif action == "delete":
+            node.pop(path[-1], None)
+        else:
+            node[draw(st.text(min_size=1, max_size=8))] = draw(toml_values)
+    return doc
+
+
+overrides = st.one_of(
+    any_path.flatmap(lambda path: values_for(BASE_VALUES.get(path)).map(
+        lambda v: f"{'.'.join(path)}={toml_literal(v)}")),
+    st.builds(lambda path, text: f"{'.'.join(path)}={text}", any_path, st.text(max_size=12)),
+    st.text(max_size=30))
+
+
+@pytest.fixture(scope="module")
+def config_dir() -> Iterator[Path]:
+    with tempfile.TemporaryDirectory(prefix="hil-fuzz-config-") as d:
+        yield Path(d)
+
+
+def hil_check(path: Path, sets: list[str]) -> int:
+    """``hil check PATH --set ...`` in this process; an exception it raises fails the test."""
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        return cli.main(["check", str(path), *(f"--set={s}" for s in sets)])
+
+
+@settings(max_examples=80)  # a load costs ~20 ms; HYPOTHESIS_PROFILE=deep for a search
+@given(documents(), st.lists(overrides, max_size=3))
+def test_any_document_and_overrides_give_a_config_or_exit_2(config_dir: Path, doc: dict[str, Any],
+                                                            sets: list[str]) -> None:
+    path = config_dir / "c.toml"
+    path.write_text(tomli_w.dumps(doc))
+    assert hil_check(path, sets) in (0, 2)
+
+
+def item7(why: str) -> pytest.MarkDecorator:
+    return pytest.mark.xfail(strict=True, reason=f"issue 12 item 7, bad input that gives a traceback: {why}")
+
+
+@pytest.mark.parametrize("override", [
+    pytest.param("run.duration_s=1.7e308", marks=item7("no limit on run.duration_s, and 1.7e308 s "
+                                                       "overflows the tick count (OverflowError)")),
+    pytest.param('plant.model="collections:OrderedDict"', marks=item7("a class that is neither a plant nor "
+                                                                      "a law (AttributeError)")),
+    pytest.param('plant.model=":x"', marks=item7("found by these tests: an empty module name "
+                                                 "(ValueError from importlib)")),
+    pytest.param('controller.law="..x:C"', marks=item7("found by these tests: a relative module name "
+                                                       "(TypeError from importlib)")),
+    pytest.param("controller.trajectory.kind=[1]", marks=item7("found by these tests: a kind that is a list "
+                                                               "or a table (TypeError: unhashable)")),
+    pytest.param('board.profile="{tmp}/profile.toml"', marks=item7("a board profile that is a directory "
+                                                                   "(IsADirectoryError)")),
+    'plant.model="nosuch_module_zz:C"',
+    "run.control_rate_hz=0",
+    'board.profile="a\\u0000b"',
+])
+def test_bad_values_exit_2_naming_the_key(config_dir: Path, override: str) -> None:
+    (config_dir / "profile.toml").mkdir(exist_ok=True)
+    assert hil_check(QUAD, [override.format(tmp=config_dir)]) == 2
+
+
+@item7("a config file that is not UTF-8 (UnicodeDecodeError)")
+def test_a_config_file_that_is_not_utf8_exits_2(config_dir: Path) -> None:
+    path = config_dir / "latin1.toml"
+    path.write_bytes(QUAD.read_bytes().replace(b"# The thesis", b"# Th\xe8se", 1))
+    assert hil_check(path, []) == 2

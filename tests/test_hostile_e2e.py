@@ -89,8 +89,9 @@ def hostile_kinds(seed: int = 12) -> dict[str, list[Message]]:
         "extra bytes": [rng.choice(good) + rng.randbytes(rng.randint(1, 20)) for _ in range(300)],
         "wrong length": [msgpack.packb([SCHEMA_VERSION, k, k, 0, 0, bytes(8 * rng.choice([0, 1, 3, 5, 12]))])
                          for k in range(800)],
-        "wrong schema": [msgpack.packb([rng.choice([0, 2, 99, -1]), k, k, 0, 0, bytes(32)]) for k in range(500)]
-        + [control("hello", schema=rng.choice([0, 2, None, "1"])) for _ in range(300)],
+        "wrong schema": [msgpack.packb([rng.choice([0, 2, 99, -1]), k, k, 0, 0, bytes(32)])
+                         for k in range(500)] + [control("hello", schema=rng.choice([0, 2, None, "1"]))
+                                                 for _ in range(300)],
         "non-finite": [controller_frame(rng, k, [rng.choice(bad_values) if i == k % 4 else 1.0
                                                  for i in range(4)]) for k in range(800)],
         "valid frames from a stranger": [controller_frame(rng, rng.randrange(TICKS)) for _ in range(1000)],
