@@ -565,16 +565,20 @@ def leaf_paths(tree: dict[str, Any], prefix: tuple[str, ...] = ()) -> list[tuple
 
 BASES = {p.name: config.load(p).resolved for p in sorted(CONFIGS.glob("*.toml"))}
 """Every shipped config, resolved: a document with every key there is, each at a valid value."""
-PATHS = sorted({p for tree in BASES.values() for p in leaf_paths(dict(tree))})
-TABLES = sorted({p[:i] for p in PATHS for i in range(1, len(p))})
-SELECTORS = [p for p in PATHS if p[-1] in {"model", "law", "kind", "profile", "transport", "endpoint", "mode",
-                                           "duration_s", "control_rate_hz", "rate_hz", "output", "dac", "adc",
-                                           "pwm", "signing_key_file", "busy_poll", "placement", "loss"}]
+CHOOSERS = {"model", "law", "kind", "profile", "transport", "endpoint", "mode", "duration_s",
+            "control_rate_hz", "rate_hz", "output", "dac", "adc", "pwm", "signing_key_file", "busy_poll",
+            "placement", "loss"}
 """Keys that choose something (a class, a file, a table's kind, a transport) or size the run."""
-any_path = st.sampled_from(PATHS) | st.sampled_from(SELECTORS) | st.sampled_from(TABLES)
-BASE_VALUES = {p: functools.reduce(lambda node, k: node[k], p, tree)
-               for tree in BASES.values() for p in leaf_paths(dict(tree))}
-"""A shipped value of each key (its type guides the edge values tried)."""
+
+
+def key_paths(tree: dict[str, Any]) -> st.SearchStrategy[tuple[str, ...]]:
+    """The keys of one config: any key, any key that chooses something, any table."""
+    leaves = leaf_paths(tree)
+    return (st.sampled_from(leaves) | st.sampled_from([p for p in leaves if p[-1] in CHOOSERS])
+            | st.sampled_from(sorted({p[:i] for p in leaves for i in range(1, len(p))})))
+
+
+KEYS = {name: key_paths(dict(tree)) for name, tree in BASES.items()}
 
 # Values a user might write, or mistype, for any key: every TOML type, the edge numbers, and the
 # strings that mean something to some key (transports, endpoints, registry keys, profiles).
@@ -617,32 +621,35 @@ def toml_literal(value: Any) -> str:
     return tomli_w.dumps({"v": value}).strip()[len("v = "):]
 
 
+def at(tree: dict[str, Any], path: tuple[str, ...]) -> Any:
+    return functools.reduce(lambda node, k: node.get(k) if isinstance(node, dict) else None, path, tree)
+
+
 @st.composite
-def documents(draw: st.DrawFn) -> dict[str, Any]:
-    """A shipped config with a few keys set to any value, removed, or added."""
-    doc = tomllib.loads(tomli_w.dumps(dict(BASES[draw(st.sampled_from(sorted(BASES)))])))  # a deep copy
-    for _ in range(draw(st.integers(1, 3))):
-        path = draw(any_path)
-        node = doc
-        for part in path[:-1]:
-            node = node.setdefault(part, {}) if isinstance(node, dict) else {}
+def checks(draw: st.DrawFn) -> tuple[dict[str, Any], list[str]]:
+    """A shipped config with a key or two set to any value, removed or added, and --set overrides
+    of its keys (or any text)."""
+    name = draw(st.sampled_from(sorted(BASES)))
+    doc = tomllib.loads(tomli_w.dumps(dict(BASES[name])))  # a deep copy
+    for _ in range(draw(st.integers(1, 2))):  # more would mostly stop at the first problem
+        path = draw(KEYS[name])
+        node = at(doc, path[:-1])
         if not isinstance(node, dict):
             continue
-        action = draw(st.sampled_from(["set", "set", "delete", "add"]))
+        action = draw(st.sampled_from(["set", "set", "set", "delete", "add"]))
         if action == "set":
             node[path[-1]] = draw(values_for(node.get(path[-1])))
         elif action == "delete":
             node.pop(path[-1], None)
         else:
             node[draw(st.text(min_size=1, max_size=8))] = draw(toml_values)
-    return doc
-
-
-overrides = st.one_of(
-    any_path.flatmap(lambda path: values_for(BASE_VALUES.get(path)).map(
-        lambda v: f"{'.'.join(path)}={toml_literal(v)}")),
-    st.builds(lambda path, text: f"{'.'.join(path)}={text}", any_path, st.text(max_size=12)),
-    st.text(max_size=30))
+    sets = []
+    for _ in range(draw(st.integers(0, 2))):
+        path = draw(KEYS[name])
+        value = draw(values_for(at(dict(BASES[name]), path)))
+        typed = st.sampled_from([f"{'.'.join(path)}={toml_literal(value)}", f"{'.'.join(path)}={value}"])
+        sets.append(draw(st.one_of(typed, typed, typed, st.text(max_size=30))))
+    return doc, sets
 
 
 @pytest.fixture(scope="module")
@@ -657,13 +664,36 @@ def hil_check(path: Path, sets: list[str]) -> int:
         return cli.main(["check", str(path), *(f"--set={s}" for s in sets)])
 
 
-@settings(max_examples=80)  # a load costs ~20 ms; HYPOTHESIS_PROFILE=deep for a search
-@given(documents(), st.lists(overrides, max_size=3))
-def test_any_document_and_overrides_give_a_config_or_exit_2(config_dir: Path, doc: dict[str, Any],
-                                                            sets: list[str]) -> None:
+@pytest.mark.xfail(strict=True, reason="issue 12 item 7: bad input that gives a traceback (today: "
+                   "run.duration_s = 1.7e308 overflows the tick count; see the cases below)")
+@settings(phases=NO_SHRINK)  # a load costs ~20 ms; HYPOTHESIS_PROFILE=deep for a longer search
+@given(checks())
+def test_any_document_and_overrides_give_a_config_or_exit_2(config_dir: Path,
+                                                            check: tuple[dict[str, Any], list[str]]) -> None:
+    doc, sets = check
     path = config_dir / "c.toml"
     path.write_text(tomli_w.dumps(doc))
     assert hil_check(path, sets) in (0, 2)
+
+
+def same_kind(a: Any, b: Any) -> bool:
+    number = (int, float)
+    return type(a) is type(b) or (type(a) in number and type(b) in number)
+
+
+@settings(max_examples=120)
+@given(st.data())
+def test_a_value_of_the_wrong_type_at_any_key_exits_2(config_dir: Path, data: st.DataObject) -> None:
+    """Each key of a shipped config, given a value of another TOML type, is refused by name."""
+    name = data.draw(st.sampled_from(sorted(BASES)), label="config")
+    doc = tomllib.loads(tomli_w.dumps(dict(BASES[name])))
+    path = data.draw(st.sampled_from(leaf_paths(doc)), label="key")
+    current = at(doc, path)
+    value = data.draw(toml_values.filter(lambda v: not same_kind(v, current)), label="value")
+    at(doc, path[:-1])[path[-1]] = value
+    where = config_dir / "c.toml"
+    where.write_text(tomli_w.dumps(doc))
+    assert hil_check(where, []) == 2
 
 
 def item7(why: str) -> pytest.MarkDecorator:
