@@ -427,7 +427,9 @@ def test_an_empty_datagram_on_the_unix_transport_is_counted(sockets_dir: Path) -
 # ------------------------------------------------------------------------------------------------
 # 3. The MAVLink parser
 
-MAV_REASONS = frozenset({"undecodable", "bad_crc_or_garbage", "bad_signature", "foreign"})
+MAV_REASONS = frozenset({"undecodable", "bad_crc_or_garbage", "bad_signature", "own", "foreign", "unknown",
+                         "truncated"})
+"""The counters of :class:`MavlinkCodec`, each drop counted once."""
 KEY, OTHER_KEY = bytes(range(32)), bytes(range(1, 33))
 MAGIC = (0xFD, 0xFE)
 """MAVLink 2 and 1 start bytes."""
@@ -461,11 +463,12 @@ def chunked(data: bytes, cuts: list[int]) -> list[bytes]:
     return [data[a:b] for a, b in itertools.pairwise(points)]
 
 
-def parse_all(codec: MavlinkCodec, chunks: list[bytes]) -> list[Any]:
-    """Every message ``codec`` returns for ``chunks``, checked to be a usable pymavlink message."""
+def parse_all(codec: MavlinkCodec, chunks: list[bytes], datagram: bool = False) -> list[Any]:
+    """Every message ``codec`` returns for ``chunks`` (stream reads, or datagrams), checked to be
+    a usable pymavlink message."""
     out = []
     for c in chunks:
-        got = codec.parse(c)
+        got = codec.parse(c, datagram=datagram)
         assert isinstance(got, list)
         for m in got:
             assert m.get_type() != "BAD_DATA" and m.get_srcSystem() == 1
@@ -474,10 +477,10 @@ def parse_all(codec: MavlinkCodec, chunks: list[bytes]) -> list[Any]:
     return out
 
 
-@given(st.binary(max_size=600), st.lists(st.integers(0, 600), max_size=8), st.booleans())
+@given(st.binary(max_size=600), st.lists(st.integers(0, 600), max_size=8), st.booleans(), st.booleans())
 def test_any_byte_stream_in_any_chunking_gives_messages_or_counted_drops(
-        data: bytes, cuts: list[int], signed: bool) -> None:
-    parse_all(simulator(KEY if signed else None), chunked(data, cuts))
+        data: bytes, cuts: list[int], signed: bool, datagrams: bool) -> None:
+    parse_all(simulator(KEY if signed else None), chunked(data, cuts), datagram=datagrams)
 
 
 @given(st.lists(mav_messages(), min_size=1, max_size=4), st.lists(st.integers(0, 10**4), max_size=8))
@@ -498,19 +501,16 @@ def test_a_message_in_garbage_is_still_found(before: bytes, message: bytes, afte
     assert bytes(found[0].get_msgbuf()) == message
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 item 10: one parser serves every datagram, so a datagram "
-                   "with a partial message (e.g. fd ff) swallows the next real one")
-@settings(phases=NO_SHRINK)
 @given(st.binary(min_size=1, max_size=40), mav_messages())
+@example(b"\xfd\xff", b"")  # issue 12 item 10: this datagram swallowed the next real answer
 def test_a_garbage_datagram_does_not_hide_the_next_one(garbage: bytes, message: bytes) -> None:
+    message = message or autopilot().heartbeat()
     codec = simulator()
-    parse_all(codec, [garbage])  # one datagram, then the next: parsed each on its own
-    found = parse_all(codec, [message])
+    parse_all(codec, [garbage], datagram=True)  # one datagram, then the next: each parsed on its own
+    found = parse_all(codec, [message], datagram=True)
     assert [bytes(m.get_msgbuf()) for m in found] == [message]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 item 10: each bad message is counted twice")
-@settings(phases=NO_SHRINK)
 @given(mav_messages(), st.data())
 def test_a_corrupted_message_is_counted_once(message: bytes, data: st.DataObject) -> None:
     where = data.draw(st.integers(10, len(message) - 1))  # past the header: payload and checksum
@@ -529,9 +529,6 @@ def test_a_message_signed_with_another_key_is_refused(data: st.DataObject) -> No
     assert codec.counters["bad_signature"] >= 1
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 item 10: pymavlink stores the signing timestamp before it "
-                   "checks the signature, so a forged message poisons the replay window")
-@settings(phases=NO_SHRINK)
 @given(st.integers(1, 2**48 - 2), st.data())
 def test_a_forged_message_does_not_lock_the_real_sender_out(ahead: int, data: st.DataObject) -> None:
     sender = autopilot(KEY)
@@ -543,13 +540,11 @@ def test_a_forged_message_does_not_lock_the_real_sender_out(ahead: int, data: st
     assert [bytes(m.get_msgbuf()) for m in parse_all(codec, [real])] == [real]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 item 10: the plant accepts its own messages replayed to it")
-@settings(phases=NO_SHRINK)
 @given(st.data())
 def test_the_plant_refuses_its_own_messages(data: st.DataObject) -> None:
     codec = simulator(KEY)
     own = data.draw(mav_messages(codec))
-    assert parse_all(codec, [own]) == []
+    assert parse_all(codec, [own]) == [] and codec.counters["own"] == 1
 
 
 # ------------------------------------------------------------------------------------------------
@@ -664,10 +659,7 @@ def hil_check(path: Path, sets: list[str]) -> int:
         return cli.main(["check", str(path), *(f"--set={s}" for s in sets)])
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 item 7: bad input that gives a traceback (today: "
-                   "run.duration_s = 1.7e308 overflows the tick count; see the cases below)")
-@settings(phases=NO_SHRINK)  # a load costs ~20 ms; HYPOTHESIS_PROFILE=deep for a longer search
-@given(checks())
+@given(checks())  # a load costs ~20 ms; HYPOTHESIS_PROFILE=deep for a longer search
 def test_any_document_and_overrides_give_a_config_or_exit_2(config_dir: Path,
                                                             check: tuple[dict[str, Any], list[str]]) -> None:
     doc, sets = check
@@ -701,18 +693,15 @@ def item7(why: str) -> pytest.MarkDecorator:
 
 
 @pytest.mark.parametrize("override", [
-    pytest.param("run.duration_s=1.7e308", marks=item7("no limit on run.duration_s, and 1.7e308 s "
-                                                       "overflows the tick count (OverflowError)")),
-    pytest.param('plant.model="collections:OrderedDict"', marks=item7("a class that is neither a plant nor "
-                                                                      "a law (AttributeError)")),
+    "run.duration_s=1.7e308",                   # once an OverflowError (issue 12 item 7), found here too
+    'plant.model="collections:OrderedDict"',    # once an AttributeError (item 7)
+    'board.profile="{tmp}/profile.toml"',       # a directory: once an IsADirectoryError (item 7)
     pytest.param('plant.model=":x"', marks=item7("found by these tests: an empty module name "
                                                  "(ValueError from importlib)")),
     pytest.param('controller.law="..x:C"', marks=item7("found by these tests: a relative module name "
                                                        "(TypeError from importlib)")),
     pytest.param("controller.trajectory.kind=[1]", marks=item7("found by these tests: a kind that is a list "
                                                                "or a table (TypeError: unhashable)")),
-    pytest.param('board.profile="{tmp}/profile.toml"', marks=item7("a board profile that is a directory "
-                                                                   "(IsADirectoryError)")),
     'plant.model="nosuch_module_zz:C"',
     "run.control_rate_hz=0",
     'board.profile="a\\u0000b"',
@@ -722,7 +711,6 @@ def test_bad_values_exit_2_naming_the_key(config_dir: Path, override: str) -> No
     assert hil_check(QUAD, [override.format(tmp=config_dir)]) == 2
 
 
-@item7("a config file that is not UTF-8 (UnicodeDecodeError)")
 def test_a_config_file_that_is_not_utf8_exits_2(config_dir: Path) -> None:
     path = config_dir / "latin1.toml"
     path.write_bytes(QUAD.read_bytes().replace(b"# The thesis", b"# Th\xe8se", 1))

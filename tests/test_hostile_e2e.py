@@ -19,7 +19,6 @@ from collections import Counter
 from pathlib import Path
 
 import msgpack
-import pytest
 import zmq
 
 from conftest import QUAD, Processes, equals_offline, events, hostile_frames, wait_for
@@ -189,8 +188,6 @@ def test_the_kinds_are_counted_as_what_they_are() -> None:
                                                           "non_finite": 2, "foreign": 1}.items()})
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 item 7: libzmq drops a frame over ZMQ_MAXMSGSIZE (and the "
-                   "sender's connection) without the plant counting it")
 def test_a_frame_over_64_kib_is_counted(tmp_path: Path) -> None:
     cfg = config.load(QUAD, ["link.heartbeat_s=0.02"]).link
     endpoint = f"ipc://{tmp_path / 'p.sock'}"
