@@ -67,13 +67,14 @@ class Codec:
         if isinstance(msg, dict):
             if not isinstance(msg.get("type"), str):
                 raise FrameError("undecodable", "control message without a type")
-            if msg.get("schema", SCHEMA_VERSION) != SCHEMA_VERSION:
-                raise FrameError("schema", f"schema {msg.get('schema')!r}")
+            schema = msg.get("schema", SCHEMA_VERSION)
+            if type(schema) is not int or schema != SCHEMA_VERSION:  # True and 1.0 are not 1
+                raise FrameError("schema", f"schema {schema!r}")
             return msg
         if type(msg) is not list or len(msg) != 6:
             raise FrameError("undecodable", "not a frame")
         schema, tick, due, send_ns, echo_ns, payload = msg
-        if schema != SCHEMA_VERSION:
+        if type(schema) is not int or schema != SCHEMA_VERSION:
             raise FrameError("schema", f"schema {schema!r}, expected {SCHEMA_VERSION}")
         if not (type(tick) is int and type(due) is int and type(send_ns) is int
                 and type(echo_ns) is int and tick >= 0):

@@ -344,7 +344,7 @@ def _build_parts(plugin: type, table: Mapping[str, Any], prefix: str, src: str,
             raise ConfigError(src, key, f"expected a table, got {sub!r}")
         if isinstance(tp, Mapping):  # a table chosen by its kind
             kind = sub.get("kind")
-            if kind not in tp:
+            if not isinstance(kind, str) or kind not in tp:
                 raise ConfigError(src, f"{key}.kind", f"expected one of {', '.join(tp)}, got {kind!r}")
             tp = tp[kind]
         parts[name] = build(tp, sub, key, src)
@@ -410,6 +410,9 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         raise ConfigError(src, "plant.rate_hz", f"expected a whole multiple of run.control_rate_hz "
                           f"({run.control_rate_hz} Hz), got {plant.rate_hz} Hz")
     ticks = run.duration_s * run.control_rate_hz
+    if round(ticks) < 1:
+        raise ConfigError(src, "run.duration_s", f"expected at least one control tick "
+                          f"(1/{run.control_rate_hz} s), got {run.duration_s} s")
     if abs(ticks - round(ticks)) > 1e-9 * max(1.0, ticks):
         raise ConfigError(src, "run.duration_s", f"expected a whole number of control ticks "
                           f"(1/{run.control_rate_hz} s), got {run.duration_s} s = {ticks:g} ticks")

@@ -115,7 +115,7 @@ def ensure_endpoint_free(endpoint: str) -> None:
 def first_difference(mine: Any, theirs: Any, prefix: str = "") -> str | None:
     """The first key at which two plain config trees differ, as ``key: here X, peer Y``."""
     if isinstance(mine, dict) and isinstance(theirs, dict):
-        for key in sorted(set(mine) | set(theirs)):
+        for key in sorted(set(mine) | set(theirs), key=repr):  # a peer's keys may be bytes
             d = first_difference(mine.get(key), theirs.get(key), f"{prefix}{key}.")
             if d:
                 return d
@@ -594,8 +594,8 @@ class UnixLink(Link):
             payload = sock.recv(MAX_FRAME_BYTES + 1)
         except ConnectionResetError:
             payload = b""
-        if payload:
-            return ident, payload
+        if payload or not _hung_up(sock):
+            return ident, payload  # an empty message (not the end of the connection): undecodable
         sock.close()
         del self.conns[ident]
         if self.role == "controller" or ident == self.peer:
@@ -614,6 +614,14 @@ class UnixLink(Link):
             self.listener = None
             with contextlib.suppress(OSError):
                 os.unlink(self.path)
+
+
+def _hung_up(sock: socket.socket) -> bool:
+    """Whether the peer of a packet socket has closed it: a read of 0 bytes is either that or an
+    empty message, which only the hang-up flags tell apart."""
+    poller = select.poll()
+    poller.register(sock, select.POLLRDHUP | select.POLLHUP)
+    return any(ev & (select.POLLRDHUP | select.POLLHUP | select.POLLERR) for _, ev in poller.poll(0))
 
 
 def open_link(role: str, endpoint: str, cfg: LinkSection, rx: SignalTable, tx: SignalTable,

@@ -55,6 +55,8 @@ def resolve(kind: str, name: str) -> type:
         keys = ", ".join(sorted(known(kind))) or "(none registered)"
         raise LookupError(f"one of {keys}, or a dotted path 'package.module:Class'; got {name!r}")
     module_name, _, attr = target.partition(":")
+    if not module_name or module_name.startswith("."):
+        raise LookupError(f"'package.module:Class' with an absolute module name; got {name!r}")
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:

@@ -36,6 +36,9 @@ def bad(values: object = None, schema: int = SCHEMA_VERSION, payload: object = N
     (bad([1.0, 2.0, 3.0]), "length"),
     (bad(payload="not bytes"), "length"),
     (bad([0.0] * 4, schema=SCHEMA_VERSION + 1), "schema"),
+    (msgpack.packb([True, 1, 1, 0, 0, b"\0" * 32]), "schema"),  # True == 1 in Python, not on the wire
+    (msgpack.packb([float(SCHEMA_VERSION), 1, 1, 0, 0, b"\0" * 32]), "schema"),
+    (msgpack.packb({"type": "hello", "schema": 1.0}), "schema"),
     (bad([0.0, math.nan, 0.0, 0.0]), "non_finite"),
     (bad([0.0, 0.0, math.inf, 0.0]), "non_finite"),
     (bad([0.0, 0.0, 0.0, -math.inf]), "non_finite"),

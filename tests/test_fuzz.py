@@ -397,8 +397,6 @@ def test_the_real_controller_joins_after_any_hostile_messages(
 
 
 @TRANSPORTS
-@pytest.mark.xfail(strict=True, reason="found by these tests: first_difference sorts a peer's config keys "
-                   "with its own, so a config with a bytes key (msgpack bin) raises TypeError")
 def test_a_hello_whose_config_has_a_bytes_key_is_refused_not_a_crash(transport: str,
                                                                      sockets_dir: Path) -> None:
     with plant_and_hostile(transport, sockets_dir) as (plant, hostile, _):
@@ -411,8 +409,6 @@ def test_a_hello_whose_config_has_a_bytes_key_is_refused_not_a_crash(transport: 
             plant.handshake(SHARED, HASH)
 
 
-@pytest.mark.xfail(strict=True, reason="found by these tests: the unix transport reads an empty datagram "
-                   "as the end of the connection, and drops it and all that follow uncounted")
 def test_an_empty_datagram_on_the_unix_transport_is_counted(sockets_dir: Path) -> None:
     cfg = dataclasses.replace(LINK_CFG["unix"], connect_timeout_s=0.5)  # today: waits for it
     with plant_and_hostile("unix", sockets_dir, cfg) as (plant, hostile, _):
@@ -688,20 +684,14 @@ def test_a_value_of_the_wrong_type_at_any_key_exits_2(config_dir: Path, data: st
     assert hil_check(where, []) == 2
 
 
-def item7(why: str) -> pytest.MarkDecorator:
-    return pytest.mark.xfail(strict=True, reason=f"issue 12 item 7, bad input that gives a traceback: {why}")
-
-
 @pytest.mark.parametrize("override", [
     "run.duration_s=1.7e308",                   # once an OverflowError (issue 12 item 7), found here too
     'plant.model="collections:OrderedDict"',    # once an AttributeError (item 7)
     'board.profile="{tmp}/profile.toml"',       # a directory: once an IsADirectoryError (item 7)
-    pytest.param('plant.model=":x"', marks=item7("found by these tests: an empty module name "
-                                                 "(ValueError from importlib)")),
-    pytest.param('controller.law="..x:C"', marks=item7("found by these tests: a relative module name "
-                                                       "(TypeError from importlib)")),
-    pytest.param("controller.trajectory.kind=[1]", marks=item7("found by these tests: a kind that is a list "
-                                                               "or a table (TypeError: unhashable)")),
+    'plant.model=":x"',                         # found by these tests: once a ValueError from importlib
+    'controller.law="..x:C"',                   # found by these tests: once a TypeError from importlib
+    "controller.trajectory.kind=[1]",           # found by these tests: once a TypeError (unhashable)
+    "run.duration_s=1e-300",                    # found by these tests: once accepted as a run of 0 ticks
     'plant.model="nosuch_module_zz:C"',
     "run.control_rate_hz=0",
     'board.profile="a\\u0000b"',
