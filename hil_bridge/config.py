@@ -99,6 +99,16 @@ class LinkSection:
     signing_key_file: str = ""
     """``mavlink`` only: sign the link with MAVLink 2 signing, the secret read from this file
     (64 hex digits; both ends need the same key). Empty: unsigned, as PX4's simulator link is."""
+    curve_secret_file: str = ""
+    """``zmq`` over tcp://: this node's CURVE secret key file (``NAME.key_secret`` from ``hil keys``,
+    mode 0600). Empty: no CURVE (refused on a non-loopback endpoint unless ``insecure``)."""
+    curve_server_public_file: str = ""
+    """The controller, with CURVE: the plant's public key file (``NAME.key``)."""
+    curve_allowed_dir: str = ""
+    """The plant, with CURVE: a directory of the public key files (``*.key``) of the controllers it
+    admits; any other client is refused by the plant's ZAP handler and counted ``curve_denied``."""
+    insecure: bool = False
+    """Allow a non-loopback tcp:// endpoint without CURVE (the summary then carries a warning)."""
     up: ImpairmentSpec = ImpairmentSpec()
     """Impairments of the plant -> controller direction (measurements)."""
     down: ImpairmentSpec = ImpairmentSpec()
@@ -185,6 +195,8 @@ class ControllerSection(NodeSection):
 
 # Keys that belong to one node's machine and may differ between the two ends of a link.
 LOCAL_KEYS = frozenset({"board.warn_channels", "link.busy_poll", "link.endpoint", "link.signing_key_file",
+                        "link.curve_secret_file", "link.curve_server_public_file", "link.curve_allowed_dir",
+                        "link.insecure",
                         "plant.cpu", "plant.rt_priority", "controller.cpu", "controller.rt_priority",
                         "run.out_dir", "run.placement"})
 
@@ -447,6 +459,7 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
             load_signing_key(link.signing_key_file)
         except (OSError, ValueError) as exc:
             raise ConfigError(src, "link.signing_key_file", f"expected a readable key file: {exc}") from None
+    _check_security(link, src)
     board = build(BoardSection, _section(raw, "board", src), "board", src)
     try:
         profile = load_profile(board.profile)
@@ -540,6 +553,27 @@ def _check_px4_pair(plant: PlantSection, controller: ControllerSection, src: str
         raise ConfigError(src, "controller.law", f"expected a law with a [controller.vehicle] table "
                           f"(arm_length_m) for transport = \"mavlink\", such as quadrotor_pid; "
                           f"got {controller.law!r}")
+
+
+def _check_security(link: LinkSection, src: str) -> None:
+    """CURVE key files readable and usable, and no non-loopback tcp:// endpoint in clear unless
+    ``link.insecure`` says so."""
+    from hil_bridge import auth
+    curve = [k for k in ("curve_secret_file", "curve_server_public_file", "curve_allowed_dir")
+             if getattr(link, k)]
+    if curve and link.transport != "zmq":
+        raise ConfigError(src, f"link.{curve[0]}", "expected no CURVE key: CURVE is for transport = "
+                          f"\"zmq\" over tcp:// (this link is {link.transport!r})")
+    if curve and not link.curve_secret_file:
+        raise ConfigError(src, "link.curve_secret_file", f"expected this node's secret key file, since "
+                          f"link.{curve[0]} is set (`hil keys NAME` makes a key pair)")
+    try:
+        auth.check_key_files(link)
+    except auth.KeyProblem as exc:
+        raise ConfigError(src, exc.key, exc.expected) from None
+    problem = auth.endpoint_problem(link, link.endpoint)
+    if problem is not None:
+        raise ConfigError(src, "link.endpoint", problem)
 
 
 def lookup(tree: Mapping[str, Any], key: str) -> Any:
