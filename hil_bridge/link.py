@@ -18,6 +18,7 @@ from typing import Any
 
 import zmq
 
+from hil_bridge import auth
 from hil_bridge.codec import MAX_FRAME_BYTES, Codec, Frame, FrameError, control
 from hil_bridge.config import LinkSection
 from hil_bridge.constants import NS_PER_S, SCHEMA_VERSION
@@ -169,13 +170,22 @@ class Link:
         self.sock.setsockopt(zmq.RCVTIMEO, slice_ms)
         self.sock.setsockopt(zmq.SNDTIMEO, slice_ms)
         try:
+            problem = auth.endpoint_problem(self.cfg, endpoint)
+            if problem is not None:
+                raise EndpointError(f"endpoint {endpoint}: {problem}")
+            self.gate = auth.apply_curve(self.sock, self.ctx, role, self.cfg, endpoint, self.counters)
             if role == "plant":
                 self.sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
                 ensure_endpoint_free(endpoint)
                 self.monitor = self.sock.get_monitor_socket(zmq.EVENT_DISCONNECTED)
                 self.sock.bind(endpoint)
+                if endpoint.startswith("ipc://"):
+                    auth.private_socket_file(endpoint[len("ipc://"):])
             else:
                 self.sock.connect(endpoint)
+        except auth.KeyProblem as exc:
+            self.close(linger_ms=0)
+            raise EndpointError(str(exc)) from None
         except zmq.ZMQError as exc:
             self.close(linger_ms=0)
             verb = "bind" if role == "plant" else "connect"
@@ -403,12 +413,13 @@ class Link:
         """Exchange role, schema, signal tables and config; raise HandshakeError on a mismatch."""
         give_up = time.monotonic_ns() + int(self.cfg.connect_timeout_s * NS_PER_S)
         mine = self._info(config, config_hash)
+        guard = auth.Guard(self.role, auth.run_secret())
         next_hello = 0
         while time.monotonic_ns() < give_up:
             if self.stop():
                 raise Interrupted("interrupted during the handshake")
             if self.role == "controller" and time.monotonic_ns() >= next_hello:
-                self.send_control("hello", **mine)
+                self._hello({**mine, **guard.hello_fields()})
                 next_hello = time.monotonic_ns() + int(self.cfg.heartbeat_s * NS_PER_S)
             got = self._recv_raw(None)
             if got is None:
@@ -418,7 +429,7 @@ class Link:
                 msg = self.rx.decode(payload)
             except FrameError as exc:
                 self.counters[exc.reason] += 1
-                if exc.reason == "schema":
+                if exc.reason == "schema" and self.role == "controller":  # the plant's answer
                     raise HandshakeError(f"the peer speaks another schema version ({exc}); "
                                          f"this end speaks {SCHEMA_VERSION}") from None
                 continue
@@ -428,18 +439,34 @@ class Link:
             self.heard = True
             kind = msg["type"]
             if self.role == "plant" and kind == "hello":
+                answer = guard.hello(ident, msg)
+                if answer is not None:  # not authenticated: answered, and the wait goes on
+                    if answer[0] == "reject":
+                        self.counters["unauthenticated"] += 1
+                    self._answer(ident, *answer)
+                    continue
                 self.peer = ident
                 problem = self._mismatch(msg, config, config_hash)
                 if problem:
                     self.send_control("reject", reason=problem)
                     raise HandshakeError(problem)
-                self.send_control("welcome", **mine)
+                self.send_control("welcome", **mine, **guard.welcome_fields(ident))
                 self.joined = True
                 self.last_rx_ns = time.monotonic_ns()
                 return
             if self.role == "controller" and kind == "reject":
                 raise HandshakeError(f"the plant refused: {msg.get('reason')}")
+            if self.role == "controller" and kind == "challenge":
+                if not guard.challenged(msg):
+                    raise HandshakeError("the plant asks for a proof of the run secret "
+                                         f"({auth.RUN_SECRET_ENV}), "
+                                         "which this controller was not given: start both with hil run")
+                next_hello = 0  # prove it at once
+                continue
             if self.role == "controller" and kind == "welcome":
+                if not guard.welcome_ok(msg):  # not our plant: it cannot prove the run secret
+                    self.counters["unauthenticated"] += 1
+                    continue
                 problem = self._mismatch(msg, config, config_hash)
                 if problem:
                     self.send_control("bye", reason=f"handshake: {problem}")
@@ -448,9 +475,44 @@ class Link:
                 self.last_rx_ns = time.monotonic_ns()
                 return
             if kind == "bye":
+                if self.role == "plant":  # from a sender that never joined: not ours to obey
+                    self.counters["unauthenticated"] += 1
+                    continue
                 raise HandshakeError(f"the {self.peer_role} stopped: {msg.get('reason')}")
         raise PeerLost(f"no {self.peer_role} answered on {self.endpoint} within "
-                       f"{self.cfg.connect_timeout_s:g} s (link.connect_timeout_s)")
+                       f"{self.cfg.connect_timeout_s:g} s (link.connect_timeout_s){self._hint()}")
+
+    def _hello(self, fields: Mapping[str, Any]) -> None:
+        """The controller's hello, repeated every heartbeat until answered. It never blocks: a
+        DEALER whose connection libzmq gave up (a CURVE key the plant refused, a plain client at a
+        CURVE plant) has nowhere to queue it, and a blocking send would wait forever."""
+        try:
+            self.sock.send(control("hello", **fields), zmq.NOBLOCK)
+        except zmq.Again:
+            return
+        self.last_tx_ns = time.monotonic_ns()
+
+    def _answer(self, ident: bytes, kind: str, fields: Mapping[str, Any]) -> None:
+        """A handshake answer to a sender that has not joined: never blocks; dropped (and counted
+        ``answer_dropped``) if it cannot be delivered."""
+        try:
+            self.sock.send(ident, zmq.SNDMORE | zmq.NOBLOCK)
+            self.sock.send(control(kind, **fields), zmq.NOBLOCK)
+        except zmq.ZMQError:
+            self.counters["answer_dropped"] += 1
+
+    def _hint(self) -> str:
+        """What the counters say about a handshake that never completed."""
+        c = self.counters
+        hints = [f"{c['curve_denied']} CURVE clients refused (their keys are not in link.curve_allowed_dir)"
+                 if c["curve_denied"] else "",
+                 f"{c['unauthenticated']} unauthenticated messages dropped" if c["unauthenticated"] else "",
+                 f"{c['schema']} messages in another schema version dropped" if c["schema"] else ""]
+        if self.role == "controller" and auth.uses_curve(self.cfg, self.role, self.endpoint):
+            hints.append("CURVE is on: the plant must list this controller's public key in its "
+                         "link.curve_allowed_dir, and link.curve_server_public_file must be the plant's key")
+        text = "; ".join(h for h in hints if h)
+        return f"; {text}" if text else ""
 
     def _count_disconnects(self) -> None:
         """Connections the plant's socket lost: a hostile or stray process that left, or one
@@ -508,6 +570,7 @@ class UnixLink(Link):
                 if os.path.exists(self.path):
                     os.unlink(self.path)  # a stale socket file (ensure_endpoint_free found no listener)
                 listener.bind(self.path)
+                auth.private_socket_file(self.path)  # before listen: nobody can connect until then
                 listener.listen(8)
             except OSError as exc:
                 listener.close()
@@ -527,9 +590,37 @@ class UnixLink(Link):
             except OSError:  # the plant is not listening yet: the handshake keeps trying
                 conn.close()
                 return None
+            uid = auth.peer_uid(conn)
+            if uid != os.getuid():
+                conn.close()
+                raise EndpointError(f"the plant listening on {self.path} runs as uid {uid}, not as this "
+                                    f"user (uid {os.getuid()}): refused")
             conn.setblocking(False)
             self.conns[b""] = conn
         return conn
+
+    def _accept(self, listener: socket.socket) -> None:
+        """Take a new connection, unless it comes from another user's process (counted ``other_uid``)."""
+        with contextlib.suppress(BlockingIOError):
+            conn, _ = listener.accept()
+            if auth.peer_uid(conn) != os.getuid():
+                self.counters["other_uid"] += 1
+                conn.close()
+                return
+            conn.setblocking(False)
+            self.conns[str(conn.fileno()).encode()] = conn
+
+    def _hello(self, fields: Mapping[str, Any]) -> None:
+        self.send_control("hello", **fields)  # never blocks: the socket is non-blocking
+
+    def _answer(self, ident: bytes, kind: str, fields: Mapping[str, Any]) -> None:
+        conn = self.conns.get(ident)
+        try:
+            if conn is None:
+                raise ConnectionError
+            conn.send(control(kind, **fields))
+        except OSError:
+            self.counters["answer_dropped"] += 1
 
     def _send(self, payload: bytes, wait: bool) -> None:
         conn = self._connection()
@@ -574,10 +665,7 @@ class UnixLink(Link):
             ready, _, _ = select.select(waiting, [], [], remaining)
             for sock in ready:
                 if sock is self.listener:
-                    with contextlib.suppress(BlockingIOError):
-                        conn, _ = sock.accept()
-                        conn.setblocking(False)
-                        self.conns[str(conn.fileno()).encode()] = conn
+                    self._accept(sock)
                     continue
                 ident = next(i for i, c in self.conns.items() if c is sock)
                 with contextlib.suppress(BlockingIOError):
