@@ -43,9 +43,30 @@ def cmd_check(args: argparse.Namespace) -> int:
     return int(Exit.OK)
 
 
+def _check_link(args: argparse.Namespace, cfg: config.Config, endpoint: str, roles: Sequence[str]) -> None:
+    """The security settings each node needs on ``endpoint``, checked before anything starts."""
+    from hil_bridge import auth
+    problem = auth.endpoint_problem(cfg.link, endpoint)
+    if problem is not None:
+        raise config.ConfigError(args.config, "--endpoint", problem)
+    for role in roles:
+        missing = auth.role_problem(cfg.link, role, endpoint)
+        if missing is not None:
+            raise config.ConfigError(args.config, missing.key, f"{missing.expected} (the {role} runs CURVE "
+                                     f"on {endpoint})")
+    try:
+        auth.run_secret()
+    except ValueError as exc:
+        raise config.ConfigError("(environment)", auth.RUN_SECRET_ENV, str(exc).partition(": ")[2]) from None
+    warning = auth.insecure_warning(cfg.resolved["link"], endpoint)
+    if warning is not None and not getattr(args, "quiet", False):
+        print(f"hil {args.command}: warning: {warning}", file=sys.stderr)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from hil_bridge.launcher import launch, new_run_dir
     cfg = _load(args, [f"run.mode={args.mode!r}"] if args.mode else [])
+    _check_link(args, cfg, cfg.link.endpoint, ("plant", "controller"))
     return launch(cfg, new_run_dir(cfg, args.out))
 
 
@@ -58,6 +79,8 @@ def _node(args: argparse.Namespace, role: str) -> int:
         problem = config.endpoint_problem(cfg.link.transport, args.endpoint)
         if problem:
             raise config.ConfigError(cfg.source, "--endpoint", f"expected {problem}; got {args.endpoint!r}")
+    endpoint = args.endpoint or auto_endpoint(cfg, private=False)
+    _check_link(args, cfg, endpoint, (role,))
     out = Path(args.out or f"{cfg.run.out_dir}/{cfg.run.name}-{role}")
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -66,7 +89,6 @@ def _node(args: argparse.Namespace, role: str) -> int:
     except OSError as exc:
         raise config.ConfigError(cfg.source, "--out" if args.out else "run.out_dir",
                                  f"expected a folder that can be made; {out}: {exc.strerror}") from None
-    endpoint = args.endpoint or auto_endpoint(cfg, private=False)
     node_cfg = cfg.plant if role == "plant" else cfg.controller
     cpu = args.cpu if args.cpu is not None else node_cfg.cpu
     if not args.quiet:
@@ -160,6 +182,43 @@ def cmd_table(args: argparse.Namespace) -> int:
     return int(Exit.OK)
 
 
+def cmd_keys(args: argparse.Namespace) -> int:
+    import os
+
+    import zmq.auth
+    folder = Path(args.dir)
+    public, secret = folder / f"{args.name}.key", folder / f"{args.name}.key_secret"
+    def refuse(problem: str) -> int:
+        print(f"hil keys: {problem}", file=sys.stderr)
+        return int(Exit.CONFIG)
+
+    if not args.name or "/" in args.name or args.name.startswith("."):
+        return refuse(f"NAME: expected a plain file name, got {args.name!r}")
+    for path in (public, secret):
+        if path.exists():
+            return refuse(f"{path}: expected no such file: it would be overwritten (remove it, or choose "
+                          "another NAME or --dir)")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        old = os.umask(0o077)  # the secret file is never readable by others, not even for a moment
+        try:
+            zmq.auth.create_certificates(folder, args.name)
+        finally:
+            os.umask(old)
+        public.chmod(0o644)
+    except OSError as exc:
+        return refuse(f"--dir: expected a folder keys can be written to; {folder}: {exc.strerror}")
+    print(f"wrote {public} (public: copy it to the other machine) and {secret} (secret, mode 0600: it "
+          "never leaves this machine)\n"
+          "in the config of the node that owns this pair:\n"
+          f'  link.curve_secret_file = "{secret}"\n'
+          "if it is the plant's pair, in each controller's config:\n"
+          f'  link.curve_server_public_file = "PATH/TO/{public.name}"\n'
+          "if it is a controller's pair, in the plant's config (a folder holding this .key file):\n"
+          '  link.curve_allowed_dir = "PATH/TO/ALLOWED"')
+    return int(Exit.OK)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from hil_bridge.bench import main as bench_main
     return bench_main(quick=args.quick)
@@ -226,6 +285,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--hil", action="store_true", help="run each over two processes instead of offline")
     p.add_argument("--out", help="folder for the runs and the table (default runs/table-TIMESTAMP)")
     p.set_defaults(func=cmd_table)
+
+    p = sub.add_parser("keys", help="make a CURVE key pair for the ZeroMQ link over tcp://")
+    p.add_argument("name", help="the pair's name: NAME.key (public) and NAME.key_secret (secret)")
+    p.add_argument("--dir", default="keys", help="folder to write them into (default: keys)")
+    p.set_defaults(func=cmd_keys)
 
     p = sub.add_parser("bench", help="measure the loop, the link and real-time pacing")
     p.add_argument("--quick", action="store_true", help="short runs (a smoke check of the benchmark)")

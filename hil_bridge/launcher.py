@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -15,6 +17,7 @@ from types import FrameType
 
 import tomli_w
 
+from hil_bridge.auth import RUN_SECRET_ENV, new_run_secret
 from hil_bridge.clock import PlacementError, check_cpu
 from hil_bridge.config import Config, ConfigError
 from hil_bridge.exits import Exit
@@ -76,11 +79,10 @@ def auto_endpoint(cfg: Config, private: bool) -> str:
             probe.bind(("127.0.0.1", 0))
             return f"tcp:127.0.0.1:{probe.getsockname()[1]}"
     scheme, suffix = ("unix://", ".unix") if cfg.link.transport == "unix" else ("ipc://", ".sock")
-    if private:
-        fd, path = tempfile.mkstemp(prefix="hil-", suffix=suffix)
-        os.close(fd)
-        os.unlink(path)
-        return f"{scheme}{path}"
+    if private:  # in a directory of its own, mode 0700: no other user can reach the socket file
+        folder = tempfile.mkdtemp(prefix="hil-")
+        atexit.register(shutil.rmtree, folder, ignore_errors=True)
+        return f"{scheme}{folder}/link{suffix}"
     return f"{scheme}/tmp/hil-{cfg.run.name}{suffix}"
 
 
@@ -120,6 +122,9 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     events = EventLog(run_dir / "events.jsonl", "launcher")
     events.emit("launch", endpoint=endpoint, placement=cpus, mode=cfg.run.mode)
     procs: dict[str, subprocess.Popen[bytes]] = {}
+    # Both nodes prove this secret to each other in the handshake (hil_bridge/auth.py); it goes
+    # through their environment, which only this user's processes can read, not their command line.
+    env = {**os.environ, RUN_SECRET_ENV: new_run_secret()}
     interrupted: list[tuple[str, float]] = []
 
     def forward(signum: int, frame: FrameType | None) -> None:
@@ -145,7 +150,7 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
                    "--endpoint", mine, "--cpu", str(cpus[role]), "--quiet"]
             with open(run_dir / f"{role}.log", "wb") as log:
                 procs[role] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                               stdin=subprocess.DEVNULL, start_new_session=True)
+                                               stdin=subprocess.DEVNULL, start_new_session=True, env=env)
         while any(p.poll() is None for p in procs.values()):
             time.sleep(0.02)
             for role, p in procs.items():

@@ -47,6 +47,32 @@ def _plant_analysis(run_dir: Path, plant: Record | None, ctrl: Record | None, ti
     return result
 
 
+def _security_warnings(run_dir: Path) -> list[str]:
+    """A warning for each node whose link crossed a network in clear (``link.insecure``): from the
+    run's config and the endpoints its nodes' ``started`` events name."""
+    import tomllib
+
+    from hil_bridge.auth import insecure_warning
+    config, log = run_dir / "config.toml", run_dir / "events.jsonl"
+    if not (config.exists() and log.exists()):
+        return []
+    try:
+        link = tomllib.loads(config.read_text()).get("link", {})
+    except tomllib.TOMLDecodeError:
+        return []
+    out: list[str] = []
+    with open(log) as f:
+        for line in f:
+            if '"started"' not in line:
+                continue
+            event = json.loads(line)
+            if event.get("event") == "started":
+                warning = insecure_warning(link, str(event.get("endpoint", "")))
+                if warning is not None and warning not in out:
+                    out.append(warning)
+    return out
+
+
 def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_hash: str = "",
               verdict: tuple[int, str] | None = None) -> dict[str, Any]:
     """Compute the summary of ``run_dir`` and write it as ``summary.json``.
@@ -107,6 +133,9 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
     }
     if verdict is not None:
         out["exit"]["code"], out["exit"]["reason"] = verdict
+    warnings = _security_warnings(run_dir)
+    if warnings:
+        out["warnings"] = warnings
     out = metrics.as_jsonable(out)
     (run_dir / "summary.json").write_text(json.dumps(out, indent=1) + "\n")
     return out
@@ -170,5 +199,6 @@ def format_summary(s: dict[str, Any]) -> str:
     dropped = {f"{r}.{k}": v for r, c in link.get("frames", {}).items() for k, v in c.items() if v}
     if dropped:
         lines.append("dropped frames: " + ", ".join(f"{k}={v}" for k, v in sorted(dropped.items())))
+    lines.extend(f"warning: {w}" for w in s.get("warnings", ()))
     lines.append(f"exit {s['exit']['code']}: {s['exit']['reason']}")
     return "\n".join(lines)
