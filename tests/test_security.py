@@ -287,6 +287,7 @@ def test_a_controller_without_an_allowed_key_never_gets_through(tmp_path: Path, 
     assert plant.returncode == 3 and "no controller answered" in plant_err
     assert ctrl.returncode == 3 and "no plant answered" in ctrl_err
     frames = node(run / "p", "plant")["frames"]
+    frames.pop("disconnected", None)  # its connection attempts, cut by libzmq: no message got in
     if controller == "stranger":
         assert set(frames) == {"curve_denied"} and frames["curve_denied"] >= 1
         assert "CURVE clients refused" in plant_err and "curve_allowed_dir" in ctrl_err
@@ -314,7 +315,8 @@ def test_a_curve_plant_is_not_reached_by_a_rogue_in_clear(tmp_path: Path, procs:
         rogue.read(0.2)
     finally:
         rogue.close()
-    assert rogue.got == [] and node(run, "plant")["frames"] == {}
+    frames = node(run, "plant")["frames"]
+    assert rogue.got == [] and set(frames) <= {"disconnected"}  # its connections cut, no message in
     assert equals_offline(QUAD, run, *SHORT)
 
 
