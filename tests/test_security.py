@@ -351,7 +351,8 @@ def test_an_insecure_link_is_named_in_the_summary(tmp_path: Path, procs: Process
     (['link.curve_secret_file="/nonexistent/a.key_secret"', 'link.endpoint="tcp://127.0.0.1:5555"'],
      "link.curve_secret_file", "/nonexistent/a.key_secret"),
     (['link.curve_allowed_dir="/nonexistent"'], "link.curve_secret_file", "curve_allowed_dir is set"),
-    (['link.transport="unix"', 'link.curve_secret_file="x"'], "link.curve_secret_file", "transport"),
+    (['link.transport="unix"', 'link.curve_secret_file="x"'], "link.curve_secret_file",
+     "CURVE is for transport"),
 ])
 def test_curve_settings_are_checked_at_load(overrides: list[str], key: str, fragment: str) -> None:
     with pytest.raises(config.ConfigError) as err:
