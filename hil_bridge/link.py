@@ -479,6 +479,7 @@ class Link:
                     self.counters["unauthenticated"] += 1
                     continue
                 raise HandshakeError(f"the {self.peer_role} stopped: {msg.get('reason')}")
+            self.counters["unexpected"] += 1  # a control message that has no place in a handshake
         raise PeerLost(f"no {self.peer_role} answered on {self.endpoint} within "
                        f"{self.cfg.connect_timeout_s:g} s (link.connect_timeout_s){self._hint()}")
 

@@ -12,6 +12,7 @@ import os
 import signal
 import socket
 import stat
+import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -379,3 +380,17 @@ def test_the_security_keys_are_machine_local(keys: Path) -> None:
                                f'link.curve_allowed_dir="{keys}/allowed"', "link.insecure=true"])
     assert curve.hash == plain.hash and curve.resolved_shared == plain.resolved_shared
     assert curve.resolved["link"]["insecure"] is True
+
+
+@pytest.mark.parametrize("transport", ["zmq", "unix"])
+@pytest.mark.parametrize("prop", ["test_every_hostile_message_in_the_handshake_is_counted_and_none_is_fatal",
+                                  "test_the_real_controller_joins_after_any_hostile_messages"])
+def test_with_the_run_secret_no_hostile_message_in_the_handshake_is_fatal(
+        transport: str, prop: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """tests/test_fuzz.py's handshake properties, under the run secret of hil run: every hostile
+    message (wrong hellos included) is counted, none is fatal, and the real controller joins.
+    (Without a secret, a hello with another configuration still stops the plant: exit 4.)"""
+    import test_fuzz
+    monkeypatch.setenv(RUN_SECRET_ENV, new_run_secret())
+    with tempfile.TemporaryDirectory(prefix="hil-sec-", dir="/tmp") as where:
+        getattr(test_fuzz, prop)(transport=transport, sockets_dir=Path(where))
