@@ -414,6 +414,10 @@ class Link:
         give_up = time.monotonic_ns() + int(self.cfg.connect_timeout_s * NS_PER_S)
         mine = self._info(config, config_hash)
         guard = auth.Guard(self.role, auth.run_secret())
+        # Whether a hello that gets this far comes from a proven peer (the run secret, or a CURVE
+        # key on the allow-list): only then does a configuration mismatch stop the plant at once.
+        authenticated = guard.secret is not None or auth.uses_curve(self.cfg, self.role, self.endpoint)
+        refused: str | None = None
         next_hello = 0
         while time.monotonic_ns() < give_up:
             if self.stop():
@@ -445,8 +449,15 @@ class Link:
                         self.counters["unauthenticated"] += 1
                     self._answer(ident, *answer)
                     continue
-                self.peer = ident
                 problem = self._mismatch(msg, config, config_hash)
+                if problem and not authenticated:
+                    # Anyone may have sent it: refuse that sender, naming the difference, and
+                    # wait on for a controller whose configuration agrees.
+                    self.counters["rejected"] += 1
+                    refused = problem
+                    self._answer(ident, "reject", {"reason": problem})
+                    continue
+                self.peer = ident
                 if problem:
                     self.send_control("reject", reason=problem)
                     raise HandshakeError(problem)
@@ -480,6 +491,10 @@ class Link:
                     continue
                 raise HandshakeError(f"the {self.peer_role} stopped: {msg.get('reason')}")
             self.counters["unexpected"] += 1  # a control message that has no place in a handshake
+        if refused is not None:
+            raise HandshakeError(f"no {self.peer_role} with an agreeing configuration joined within "
+                                 f"{self.cfg.connect_timeout_s:g} s (link.connect_timeout_s); "
+                                 f"{self.counters['rejected']} refused, the last because {refused}")
         raise PeerLost(f"no {self.peer_role} answered on {self.endpoint} within "
                        f"{self.cfg.connect_timeout_s:g} s (link.connect_timeout_s){self._hint()}")
 

@@ -225,8 +225,11 @@ def test_two_nodes_over_tcp_loopback(tmp_path: Path, procs: Processes) -> None:
 def test_handshake_names_the_configuration_difference(tmp_path: Path, procs: Processes) -> None:
     port = free_tcp_port()
     ep = f"tcp://127.0.0.1:{port}"
-    plant = procs.start("plant", str(QUAD), "--endpoint", ep, "--out", str(tmp_path / "p"), *SHORT)
-    ctrl = procs.start("controller", str(QUAD), "--endpoint", ep, "--out", str(tmp_path / "c"), *SHORT,
+    # Nobody is authenticated here (no run secret, no CURVE): the plant refuses the hello, names
+    # the difference to its sender, and waits on for an agreeing controller until its timeout.
+    wait = ("--set", "link.connect_timeout_s=3.0")
+    plant = procs.start("plant", str(QUAD), "--endpoint", ep, "--out", str(tmp_path / "p"), *SHORT, *wait)
+    ctrl = procs.start("controller", str(QUAD), "--endpoint", ep, "--out", str(tmp_path / "c"), *SHORT, *wait,
                        "--set", "controller.params.x.kp=3.0")
     _, plant_err = plant.communicate(timeout=30)
     _, ctrl_err = ctrl.communicate(timeout=30)

@@ -5,8 +5,8 @@ The property is the same everywhere: hostile input gives a usable result or the 
 counted or named refusal, never another exception. Examples are generated deterministically (the
 ``ci`` profile in conftest.py); ``HYPOTHESIS_PROFILE=deep`` searches much further.
 
-Properties that today's code breaks because of a known item of issue 12 are marked ``xfail`` with
-``strict=True`` and the item: the mark comes off with the fix.
+The handshake's properties hold with nobody authenticated (no run secret, no CURVE), the hardest
+case: a hello whose configuration disagrees is refused to its sender and counted ``rejected``.
 """
 
 from __future__ import annotations
@@ -189,11 +189,11 @@ SHARED = {"run": {"seed": 1, "duration_s": 2.0}, "link": {"timeout_s": 1.0}}
 HASH = "h1"
 SENTINEL = b"\xc1 end of the hostile messages"
 """Sent after every hostile sequence: 0xc1 is no msgpack type, so the plant counts it undecodable."""
-LINK_REASONS = FRAME_REASONS | {"early", "stale", "foreign", "unexpected", "unauthenticated"}
+LINK_REASONS = FRAME_REASONS | {"early", "stale", "foreign", "unexpected", "unauthenticated", "rejected"}
 TRANSPORTS = pytest.mark.parametrize("transport", ["zmq", "unix"])
 NO_SHRINK = (Phase.explicit, Phase.reuse, Phase.generate)
-"""For the properties marked xfail: today's first counterexample is enough, and shrinking it costs
-seconds. Take this off with the mark, to see the smallest counterexample of a regression."""
+"""For the slow handshake properties: the first counterexample of a regression is enough, and
+shrinking it costs seconds. Take this off to see the smallest one."""
 
 
 def link_section(transport: str) -> config.LinkSection:
@@ -341,8 +341,6 @@ def test_hostile_messages_in_the_handshake_raise_only_link_errors(
         assert set(plant.counters) <= LINK_REASONS, plant.counters
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 item 9: unauthenticated messages are fatal during the "
-                   "handshake, and control messages of other types are dropped uncounted")
 @TRANSPORTS
 @settings(max_examples=60, phases=NO_SHRINK)
 @given(messages=hostile_messages(perfect_hello=False))
@@ -358,8 +356,6 @@ def test_every_hostile_message_in_the_handshake_is_counted_and_none_is_fatal(
         assert sum(plant.counters.values()) == plant.seen == len(messages) + 1, plant.counters
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 item 9: unauthenticated messages are fatal during the "
-                   "handshake")
 @TRANSPORTS
 @settings(max_examples=60, phases=NO_SHRINK)
 @given(messages=hostile_messages(perfect_hello=False))
