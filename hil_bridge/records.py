@@ -119,10 +119,12 @@ def _strings(header: dict[str, Any], key: str, path: Path) -> tuple[str, ...]:
     return tuple(value)
 
 
-def load_record(base: str | Path) -> Record:
+def load_record(base: str | Path, mmap: bool = False) -> Record:
     """Load ``base.f64`` with its ``base.json``; a partly written last row is left out.
 
-    RecordError names the file when either cannot be read or the header is not a record's."""
+    ``mmap``: map the file read-only instead of reading it (no copy on the heap; the pages a
+    caller touches are the page cache's). RecordError names the file when either cannot be read
+    or the header is not a record's."""
     base = Path(base)
     if base.suffix in (".f64", ".json"):
         base = base.with_suffix("")
@@ -137,12 +139,16 @@ def load_record(base: str | Path) -> Record:
     if not columns or len(units) != len(columns) or header.get("dtype", "<f8") != "<f8":
         raise RecordError(f"{path}: expected columns, one unit per column and dtype <f8; got "
                           f"{len(columns)} columns, {len(units)} units, dtype {header.get('dtype')!r}")
+    data: np.ndarray
     try:
-        flat = np.fromfile(base.with_suffix(".f64"), dtype="<f8")
+        if mmap and (rows := record_rows(base)):
+            data = np.memmap(base.with_suffix(".f64"), dtype="<f8", mode="r", shape=(rows, len(columns)))
+        else:
+            flat = np.fromfile(base.with_suffix(".f64"), dtype="<f8")
+            rows = flat.size // len(columns)
+            data = flat[: rows * len(columns)].reshape(rows, len(columns))
     except OSError as exc:
         raise RecordError(f"{base.with_suffix('.f64')}: expected the record's rows: {exc.strerror}") from None
-    rows = flat.size // len(columns)
-    data = flat[: rows * len(columns)].reshape(rows, len(columns))
     groups = header.get("groups", {})
     if not isinstance(groups, dict):
         raise RecordError(f"{path}: groups: expected a table of column lists, got {groups!r}"[:200])
@@ -157,6 +163,25 @@ RECORDS = ("plant", "controller")
 def records_in(run: Path) -> tuple[str, ...]:
     """The names of the records (of :data:`RECORDS`) that the folder ``run`` holds."""
     return tuple(name for name in RECORDS if (run / f"{name}.json").is_file())
+
+
+def _base(base: str | Path) -> Path:
+    base = Path(base)
+    return base.with_suffix("") if base.suffix in (".f64", ".json") else base
+
+
+def read_blocks(base: str | Path, columns: int, start: int, stop: int,
+                block_rows: int = 1 << 13) -> Iterator[np.ndarray]:
+    """Rows ``start`` to ``stop`` of ``base.f64`` as arrays of at most ``block_rows`` rows each,
+    read one after the other (the heap holds one block at a time: 2 MB for 32 columns)."""
+    with open(_base(base).with_suffix(".f64"), "rb") as f:
+        for a in range(start, stop, block_rows):
+            b = min(a + block_rows, stop)
+            skip = a * columns * 8 if a == start else 0  # from where the last block ended
+            flat = np.fromfile(f, dtype="<f8", count=(b - a) * columns, offset=skip)
+            if flat.size < (b - a) * columns:
+                raise ValueError(f"{f.name}: ends at row {a + flat.size // columns}, expected {stop} rows")
+            yield flat.reshape(b - a, columns)
 
 
 class EventLog:

@@ -3,17 +3,44 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hil_bridge import metrics
-from hil_bridge.records import Record, load_record
+from hil_bridge.records import Record, load_record, read_blocks, record_rows
+
+BLOCK_ROWS = 1 << 13
+"""Rows read at a time: the summary streams the records, so a long run needs no more memory."""
 
 
-def _load(run_dir: Path, name: str) -> Record | None:
-    return load_record(run_dir / name) if (run_dir / f"{name}.json").exists() else None
+@dataclass(frozen=True)
+class _Header:
+    """A record's layout (its ``.json``) and its whole rows on disk."""
+
+    base: Path
+    columns: tuple[str, ...]
+    groups: dict[str, tuple[str, ...]]
+    rows: int
+
+    def col(self, name: str) -> int:
+        return self.columns.index(name)
+
+    def blocks(self, stop: int) -> Iterator[np.ndarray]:
+        return read_blocks(self.base, len(self.columns), 0, stop, BLOCK_ROWS)
+
+
+def _header(run_dir: Path, name: str) -> _Header | None:
+    path = run_dir / f"{name}.json"
+    if not path.exists():
+        return None
+    h = json.loads(path.read_text())
+    columns = tuple(h["columns"])
+    groups = {k: tuple(v) for k, v in h.get("groups", {}).items()}
+    return _Header(run_dir / name, columns, groups, record_rows(run_dir / name))
 
 
 def _node(run_dir: Path, role: str) -> dict[str, Any] | None:
@@ -35,16 +62,74 @@ def plant_class(run_dir: Path) -> type | None:
         return None
 
 
-def _plant_analysis(run_dir: Path, plant: Record | None, ctrl: Record | None, ticks: int) -> dict[str, Any]:
-    """A plant's own summary sections (optional ``summarize(plant, controller, config)`` hook)."""
+def _plant_analysis(run_dir: Path, plant: _Header | None, ctrl: _Header | None,
+                    ticks: int) -> dict[str, Any]:
+    """A plant's own summary sections (optional ``summarize(plant, controller, config)`` hook),
+    given the records mapped read-only, not read into memory."""
     cls = plant_class(run_dir)
     hook = getattr(cls, "summarize", None)
     if hook is None or plant is None or ticks < 2:
         return {}
     import tomllib
     resolved = tomllib.loads((run_dir / "config.toml").read_text())
-    result: dict[str, Any] = hook(plant, ctrl, resolved, min(ticks, len(plant)))
+    p: Record = load_record(plant.base, mmap=True)
+    c: Record | None = load_record(ctrl.base, mmap=True) if ctrl is not None else None
+    result: dict[str, Any] = hook(p, c, resolved, min(ticks, len(p)))
     return result
+
+
+def _tracking(ctrl: _Header, truth: _Header, ticks: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Tracking metrics of every referenced axis and effort of every command, block by block."""
+    rows = min(ticks, ctrl.rows, truth.rows)  # a killed node's record ends at its last flush
+    axes = {}
+    for col in ctrl.groups.get("references", ()):
+        axis = col[: -len("_ref")] if col.endswith("_ref") else None
+        if axis and axis in truth.columns:
+            axes[axis] = (ctrl.col(col), truth.col(axis), metrics.Tracking(rows))
+    commands = {col: (ctrl.col(col), metrics.Effort()) for col in ctrl.groups.get("outputs", ())}
+    ti = ctrl.col("t_s")
+    same = truth.base == ctrl.base
+    for c, tr in zip(ctrl.blocks(rows), ctrl.blocks(rows) if same else truth.blocks(rows)):
+        t = c[:, ti]
+        for ri, yi, acc in axes.values():
+            acc.feed(t, c[:, ri], tr[:, yi])
+        for ui, eff in commands.values():
+            eff.feed(t, c[:, ui])
+    return ({a: acc.result() for a, (_, _, acc) in axes.items()},
+            {k: eff.result() for k, (_, eff) in commands.items()})
+
+
+def _link(plant: _Header, ctrl: _Header | None, rows: int, mode: str) -> dict[str, Any]:
+    """Round trip, lateness, wire time (exact percentiles over several passes) and misses."""
+    rtt_i, late_i, miss_i = plant.col("rtt_ns"), plant.col("lateness_ns"), plant.col("missed")
+    wire = ctrl is not None and "compute_ns" in ctrl.columns and ctrl.rows >= rows
+    stats = {"rtt": metrics.Percentiles()}
+    if mode == "realtime":
+        stats["lateness"] = metrics.Percentiles()
+    if wire:
+        stats["wire"] = metrics.Percentiles()
+    missed = 0.0
+    first = True
+    while any([p.begin_pass() for p in stats.values()]):
+        ctrl_blocks = ctrl.blocks(rows) if wire and ctrl is not None else None
+        for p in plant.blocks(rows):
+            rtt = p[:, rtt_i]
+            if first:
+                missed += float(p[:, miss_i].sum())
+            stats["rtt"].feed(rtt)
+            if "lateness" in stats:
+                stats["lateness"].feed(p[:, late_i])
+            if ctrl_blocks is not None and ctrl is not None:
+                compute = next(ctrl_blocks)[:, ctrl.col("compute_ns")]
+                stats["wire"].feed(np.where(rtt >= 0, rtt - compute, -1.0))
+        first = False
+    link: dict[str, Any] = {"rtt": stats["rtt"].result(), "missed": int(missed),
+                            "miss_rate": int(missed) / rows}
+    if "lateness" in stats:
+        link["lateness"] = stats["lateness"].result()
+    if "wire" in stats:
+        link["wire"] = stats["wire"].result()
+    return link
 
 
 def _security_warnings(run_dir: Path) -> list[str]:
@@ -80,7 +165,7 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
     ``verdict`` (exit code, reason) is the supervisor's, when it knows more than the nodes wrote
     (a node killed by a signal writes nothing).
     """
-    plant, ctrl = _load(run_dir, "plant"), _load(run_dir, "controller")
+    plant, ctrl = _header(run_dir, "plant"), _header(run_dir, "controller")
     nodes = {r: n for r in ("plant", "controller", "offline") if (n := _node(run_dir, r)) is not None}
     ticks = min((n["ticks"] for n in nodes.values()), default=0)
     wall = max((n["wall_s"] for n in nodes.values()), default=0.0)
@@ -91,33 +176,12 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
         "metrics": {}, "commands": {}, "link": {},
     }
     if ctrl is not None and ticks > 1:
-        truth = plant if plant is not None else ctrl
-        rows = min(ticks, len(ctrl), len(truth))  # a killed node's record ends at its last flush
-        c, tr = ctrl.data[:rows], truth.data[:rows]
-        t = c[:, ctrl.columns.index("t_s")]
-        for col in ctrl.groups.get("references", ()):
-            axis = col[: -len("_ref")] if col.endswith("_ref") else None
-            if axis and axis in truth.columns:
-                out["metrics"][axis] = metrics.tracking(t, c[:, ctrl.columns.index(col)],
-                                                        tr[:, truth.columns.index(axis)])
-        for col in ctrl.groups.get("outputs", ()):
-            out["commands"][col] = metrics.effort(t, c[:, ctrl.columns.index(col)])
+        out["metrics"], out["commands"] = _tracking(ctrl, plant if plant is not None else ctrl, ticks)
     analysis = _plant_analysis(run_dir, plant, ctrl, ticks)
     if analysis:
         out.update(analysis)
     if plant is not None and ticks > 0 and mode != "offline":
-        p = plant.data[:min(ticks, len(plant))]
-        rtt = p[:, plant.columns.index("rtt_ns")]
-        late = p[:, plant.columns.index("lateness_ns")]
-        missed = int(p[:, plant.columns.index("missed")].sum())
-        link: dict[str, Any] = {"rtt": metrics.percentiles_us(rtt), "missed": missed,
-                                "miss_rate": missed / len(p)}
-        if mode == "realtime":
-            link["lateness"] = metrics.percentiles_us(late)
-        if ctrl is not None and "compute_ns" in ctrl.columns and len(ctrl) >= len(p):
-            compute = ctrl.data[:len(p), ctrl.columns.index("compute_ns")]
-            link["wire"] = metrics.percentiles_us(np.where(rtt >= 0, rtt - compute, -1.0))
-        out["link"] = link
+        out["link"] = _link(plant, ctrl, min(ticks, plant.rows), mode)
     if mode != "offline":
         out["link"]["frames"] = {r: n.get("frames", {}) for r, n in nodes.items()}
     chains: dict[str, Any] = {}
@@ -199,6 +263,5 @@ def format_summary(s: dict[str, Any]) -> str:
     dropped = {f"{r}.{k}": v for r, c in link.get("frames", {}).items() for k, v in c.items() if v}
     if dropped:
         lines.append("dropped frames: " + ", ".join(f"{k}={v}" for k, v in sorted(dropped.items())))
-    lines.extend(f"warning: {w}" for w in s.get("warnings", ()))
     lines.append(f"exit {s['exit']['code']}: {s['exit']['reason']}")
     return "\n".join(lines)
