@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup run test bench lint clean
+.PHONY: setup run test bench soak lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,12 @@ test: $(STAMP)
 ## the filter against real time (about 3 minutes)
 bench: $(STAMP)
 	$(BIN)/hil bench
+
+## soak: the quadrotor at 1 kHz in real time for an hour, each node's RSS, descriptors and misses
+## sampled every minute, then a verdict (not in CI; SOAK_S=600 for a shorter one)
+SOAK_S ?= 3600
+soak: $(STAMP)
+	$(BIN)/hil soak configs/quadrotor-pid.toml --duration $(SOAK_S)
 
 ## lint: ruff and mypy --strict
 lint: $(STAMP)

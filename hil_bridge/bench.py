@@ -233,12 +233,91 @@ def filter_runs(sim_s: float) -> dict[str, float]:
     return out
 
 
-def main(quick: bool = False) -> int:
+GOALS = {(1000, "zmq"): (0.1, 1.2), (10000, "unix"): (0.5, None)}
+"""Real-time goals against the bare loop: (rate, carrier) -> (misses at most the bare loop's plus
+this many percentage points, p99 lateness at most this many times the bare loop's, or None)."""
+
+
+def bare_figures(rate: int, ticks: int, spin_us: int, cpu: int, priority: int = 0) -> dict[str, float]:
+    """:func:`hil_bridge.clock.bare_loop` in this process, pinned to ``cpu`` (and at SCHED_FIFO
+    ``priority`` if not 0) as a node would be: p50/p99/max lateness (us), missed ticks, miss rate."""
+    from hil_bridge.clock import bare_loop, bare_missed
+    old_cpus, old_policy = os.sched_getaffinity(0), os.sched_getscheduler(0)
+    try:
+        if cpu >= 0:
+            os.sched_setaffinity(0, {cpu})
+        if priority:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        late = bare_loop(rate, ticks, spin_us * 1000)
+    finally:
+        if priority:
+            os.sched_setscheduler(0, old_policy, os.sched_param(0))
+        os.sched_setaffinity(0, old_cpus)
+    v = np.frombuffer(late, dtype=np.int64) / 1000.0
+    p50, p99 = np.percentile(v, [50, 99])
+    missed = bare_missed(late, rate)
+    return {"p50_us": float(p50), "p99_us": float(p99), "max_us": float(v.max()), "missed": missed,
+            "miss_rate": missed / ticks}
+
+
+def against_bare(rate: int, carrier: str, node_p99_us: float, node_miss: float, bare_p99_us: float,
+                 bare_miss: float) -> str:
+    """The nodes against the bare loop (p99 as a ratio, misses as a difference in percentage
+    points), with the goal for this rate and carrier and whether it is met."""
+    ratio = node_p99_us / bare_p99_us if bare_p99_us > 0 else float("inf")
+    pp = (node_miss - bare_miss) * 100.0
+    text = f"p99 {ratio:.2f}x the bare loop's, misses {pp:+.3f} pp"
+    goal = GOALS.get((rate, carrier))
+    if goal is None:
+        return text + " (no goal)"
+    max_pp, max_ratio = goal
+    met = pp <= max_pp and (max_ratio is None or ratio <= max_ratio)
+    want = f"misses <= bare + {max_pp:g} pp" + (f", p99 <= {max_ratio:g}x bare" if max_ratio else "")
+    return f"{text}; goal {want}: {'met' if met else 'NOT MET'}"
+
+
+def realtime_rows(rt_s: float, same: int, other: int) -> None:
+    """Section 2: real-time runs at 1 and 10 kHz over ZeroMQ and 10 and 20 kHz over unix, each
+    right after a bare pacing loop of as many ticks on the plant's CPU, and the nodes against it."""
+    spin_us = config.load(CONFIG).run.spin_us
+    print(f"\n2. realtime pacing, {rt_s:g} s each (ZeroMQ: both nodes on CPU {same}; unix: busy-polling "
+          f"on split CPUs); lateness of the tick start; run.spin_us = {spin_us}; each row after a bare "
+          "loop (the same sleep-then-spin, no I/O, one process on the plant's CPU, as many ticks)")
+    print(f"   {'rate':<8}{'scheduling':<18}{'loop':<7}{'p50 us':>9}{'p99 us':>10}{'max us':>11}"
+          f"{'missed':>9}{'miss rate':>11}")
+    policies = [("ordinary", 0)] + ([("SCHED_FIFO 50", 50)] if fifo_allowed() else [])
+    unix = ['link.transport="unix"', "link.busy_poll=true", 'run.placement="split"']
+    rows: list[tuple[int, str, int, list[str]]] = [(rate, policy, prio, []) for rate in (1000, 10000)
+                                                   for policy, prio in policies]
+    rows += [(rate, "unix, ordinary", 0, unix) for rate in (10000, 20000)]
+    for rate, policy, prio, extra in rows:
+        carrier = "unix" if extra else "zmq"
+        ticks = round(rt_s * rate)
+        bare = bare_figures(rate, ticks, spin_us, other if extra else same, prio)
+        s = loop_run([f"run.duration_s={rt_s}", f"run.control_rate_hz={rate}", f"plant.rate_hz={rate}",
+                      f"plant.rt_priority={prio}", f"controller.rt_priority={prio}", *extra], mode="realtime")
+        link = s["link"]
+        assert isinstance(link, dict)
+        late = link["lateness"]
+        print(f"   {rate:<8}{policy:<18}{'bare':<7}{bare['p50_us']:>9.1f}{bare['p99_us']:>10.1f}"
+              f"{bare['max_us']:>11.1f}{bare['missed']:>9}{bare['miss_rate']:>11.3%}")
+        print(f"   {'':<26}{'nodes':<7}{late['p50_us']:>9.1f}{late['p99_us']:>10.1f}"
+              f"{late['max_us']:>11.1f}{link['missed']:>9}{link['miss_rate']:>11.3%}")
+        print(f"   {'':<26}" + against_bare(rate, carrier, late["p99_us"], link["miss_rate"], bare["p99_us"],
+                                           bare["miss_rate"]))
+    if not fifo_allowed():
+        print("   (SCHED_FIFO refused here: rows with a real-time priority were left out)")
+
+
+def main(quick: bool = False, only: str | None = None) -> int:
     cpus = sorted(os.sched_getaffinity(0))
     same, other = cpus[-1], cpus[0]
     n_pp = 2000 if quick else 20000
     sim_s = 1.0 if quick else 10.0
     rt_s = 1.0 if quick else 20.0
+    if only == "realtime":
+        realtime_rows(rt_s, same, other)
+        return 0
     print(f"hil bench ({'quick' if quick else 'full'}): {len(cpus)} CPUs, python {sys.version.split()[0]}")
 
     print("\n1. lockstep loop (quadrotor + PID + records) against a bare pyzmq ping-pong, same run")
@@ -250,25 +329,7 @@ def main(quick: bool = False) -> int:
         ticks_s = float(s["ticks"]) / float(s["wall_s"])  # type: ignore[arg-type]
         print(f"   {name:<12}{pp:>14.0f}{ticks_s:>15.0f}{ticks_s / pp:>8.2f}{ticks_s / 1000:>13.1f}")
 
-    print(f"\n2. realtime pacing, {rt_s:g} s each (ZeroMQ: both nodes on CPU {same}; unix: busy-polling "
-          "on split CPUs); lateness of the tick start")
-    print(f"   {'rate':<8}{'scheduling':<18}{'p50 us':>9}{'p99 us':>10}{'max us':>11}"
-          f"{'missed':>9}{'miss rate':>11}")
-    policies = [("ordinary", 0)] + ([("SCHED_FIFO 50", 50)] if fifo_allowed() else [])
-    unix = ['link.transport="unix"', "link.busy_poll=true", 'run.placement="split"']
-    rows: list[tuple[int, str, int, list[str]]] = [(rate, policy, prio, []) for rate in (1000, 10000)
-                                                   for policy, prio in policies]
-    rows += [(rate, "unix, ordinary", 0, unix) for rate in (10000, 20000)]
-    for rate, policy, prio, extra in rows:
-        s = loop_run([f"run.duration_s={rt_s}", f"run.control_rate_hz={rate}", f"plant.rate_hz={rate}",
-                      f"plant.rt_priority={prio}", f"controller.rt_priority={prio}", *extra], mode="realtime")
-        link = s["link"]
-        assert isinstance(link, dict)
-        late = link["lateness"]
-        print(f"   {rate:<8}{policy:<18}{late['p50_us']:>9.1f}{late['p99_us']:>10.1f}"
-              f"{late['max_us']:>11.1f}{link['missed']:>9}{link['miss_rate']:>11.3%}")
-    if not fifo_allowed():
-        print("   (SCHED_FIFO refused here: rows with a real-time priority were left out)")
+    realtime_rows(rt_s, same, other)
 
     chains, ideal = chain_cost_us(2000 if quick else 20000)
     print("\n3. board chains, 16 signals (12 measurements, 4 commands; ds1104 converters, delay + jitter)")
@@ -309,4 +370,4 @@ if __name__ == "__main__":
     elif len(sys.argv) == 6 and sys.argv[1] == "--unix-pong":
         _unix_pong(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5] == "1")
     else:
-        sys.exit(main(quick="--quick" in sys.argv))
+        sys.exit(main(quick="--quick" in sys.argv, only="realtime" if "--realtime" in sys.argv else None))

@@ -221,7 +221,23 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from hil_bridge.bench import main as bench_main
-    return bench_main(quick=args.quick)
+    return bench_main(quick=args.quick, only=args.only)
+
+
+def cmd_soak(args: argparse.Namespace) -> int:
+    import time
+
+    from hil_bridge.soak import soak
+    for key, value in (("--duration", args.duration), ("--every", args.every), ("--bare", args.bare)):
+        if not value > 0:
+            raise config.ConfigError("hil soak", key, f"expected a positive number of seconds, got {value:g}")
+    cfg = _load(args, ['run.mode="realtime"', f"run.duration_s={args.duration!r}"])
+    out = Path(args.out or f"{cfg.run.out_dir}/soak-{time.strftime('%Y%m%d-%H%M%S')}")
+    if out.exists() and any(out.iterdir()):
+        print(f"hil soak: --out: {out} already holds files; choose an empty or new folder", file=sys.stderr)
+        return int(Exit.CONFIG)
+    out.mkdir(parents=True, exist_ok=True)
+    return soak(cfg, out, args.every, args.bare, args.warmup)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -291,8 +307,21 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--dir", default="keys", help="folder to write them into (default: keys)")
     p.set_defaults(func=cmd_keys)
 
+    p = sub.add_parser("soak", help="a long real-time run; nodes' memory, descriptors and misses sampled")
+    _with_config(p)
+    p.add_argument("--duration", type=float, default=3600.0, help="seconds of real time (default 3600)")
+    p.add_argument("--every", type=float, default=60.0, help="sampling interval in seconds (default 60)")
+    p.add_argument("--bare", type=float, default=30.0,
+                   help="seconds of the bare pacing loop measured first (default 30)")
+    p.add_argument("--warmup", type=float, default=60.0,
+                   help="growth is counted from the first sample at or after this (s, default 60)")
+    p.add_argument("--out", help="folder for soak.csv, soak.json and the run (default run.out_dir/soak-TIME)")
+    p.set_defaults(func=cmd_soak)
+
     p = sub.add_parser("bench", help="measure the loop, the link and real-time pacing")
     p.add_argument("--quick", action="store_true", help="short runs (a smoke check of the benchmark)")
+    p.add_argument("--only", choices=("realtime",), help="run one section only (realtime: the real-time "
+                   "rows against the bare pacing loop)")
     p.set_defaults(func=cmd_bench)
     return top
 

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import os
 import time
+from array import array
+
+from hil_bridge.constants import NS_PER_S
 
 
 class PlacementError(Exception):
@@ -43,3 +46,21 @@ def wait_until(deadline_ns: int, spin_ns: int) -> int:
     while now < deadline_ns:
         now = time.monotonic_ns()
     return now - deadline_ns
+
+
+def bare_loop(rate_hz: int, ticks: int, spin_ns: int) -> array[int]:
+    """The nodes' pacing with nothing else: ``ticks`` deadlines ``1 / rate_hz`` apart (from 2 ms
+    after the call, as the plant's), each waited for by :func:`wait_until`; no I/O. Returns the
+    lateness of each tick in ns, the machine's own limit for a paced loop in this process."""
+    late = array("q", bytes(8 * ticks))
+    start = time.monotonic_ns() + 2_000_000
+    for k in range(ticks):
+        late[k] = wait_until(start + k * NS_PER_S // rate_hz, spin_ns)
+    return late
+
+
+def bare_missed(lateness_ns: array[int], rate_hz: int) -> int:
+    """Ticks of a bare loop that count as missed by the plant's own rule: a tick that starts
+    more than one period late."""
+    period = NS_PER_S // rate_hz
+    return sum(1 for x in lateness_ns if x > period)

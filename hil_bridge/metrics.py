@@ -97,7 +97,7 @@ class Tracking:
     def __init__(self, n: int) -> None:
         self.n, self.seen = n, 0
         self.tail_from = int(0.9 * n)
-        self.dt = 0.0
+        self.first_t = self.dt = 0.0
         self.max_abs, self.sum_sq, self.sum_abs, self.sum_tabs, self.tail_abs = 0.0, 0.0, 0.0, 0.0, 0.0
         self.jumps, self.prev_ref = 0, 0.0
         self.r0 = self.size = self.t_jump = 0.0
@@ -113,8 +113,11 @@ class Tracking:
             return
         e = ref - y
         a = np.abs(e)
-        if self.seen == 0 and t.size > 1:
-            self.dt = float(t[1] - t[0])
+        if self.seen == 0:
+            self.first_t = float(t[0])
+            self.dt = float(t[1] - t[0]) if t.size > 1 else 0.0
+        elif self.seen == 1:
+            self.dt = float(t[0]) - self.first_t
         self.max_abs = max(self.max_abs, float(a.max()))
         self.sum_sq += np.sum(e * e)
         self.sum_abs += np.sum(a)
