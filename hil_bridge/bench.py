@@ -116,14 +116,15 @@ def unix_pingpong(cpu_a: int, cpu_b: int, n: int, busy: bool) -> float:
     return rate
 
 
-def loop_run(overrides: list[str], mode: str = "lockstep") -> dict[str, object]:
-    """One ``hil run`` of the quadrotor in a scratch folder; returns its summary figures."""
+def loop_run(overrides: list[str], mode: str = "lockstep", allow_fail: bool = False) -> dict[str, object]:
+    """One ``hil run`` of the quadrotor in a scratch folder; returns its summary figures (a failed
+    run raises, unless ``allow_fail``)."""
     import json
     cfg = config.load(CONFIG, [f"run.mode={mode!r}", *overrides])
     with tempfile.TemporaryDirectory() as tmp:
         code = launch(cfg, Path(tmp), verbose=False)
         summary: dict[str, object] = json.loads((Path(tmp) / "summary.json").read_text())
-    if code != 0:
+    if code != 0 and not allow_fail:
         raise RuntimeError(f"benchmark run failed: {summary['exit']}")
     return summary
 
@@ -295,9 +296,10 @@ def realtime_rows(rt_s: float, same: int, other: int) -> None:
         ticks = round(rt_s * rate)
         bare = bare_figures(rate, ticks, spin_us, other if extra else same, prio)
         s = loop_run([f"run.duration_s={rt_s}", f"run.control_rate_hz={rate}", f"plant.rate_hz={rate}",
-                      f"plant.rt_priority={prio}", f"controller.rt_priority={prio}", *extra], mode="realtime")
-        link = s["link"]
-        assert isinstance(link, dict)
+                      f"plant.rt_priority={prio}", f"controller.rt_priority={prio}", *extra], mode="realtime",
+                     allow_fail=True)
+        link, end = s["link"], s["exit"]
+        assert isinstance(link, dict) and isinstance(end, dict)
         late = link["lateness"]
         print(f"   {rate:<8}{policy:<18}{'bare':<7}{bare['p50_us']:>9.1f}{bare['p99_us']:>10.1f}"
               f"{bare['max_us']:>11.1f}{bare['missed']:>9}{bare['miss_rate']:>11.3%}")
@@ -305,6 +307,8 @@ def realtime_rows(rt_s: float, same: int, other: int) -> None:
               f"{late['max_us']:>11.1f}{link['missed']:>9}{link['miss_rate']:>11.3%}")
         print(f"   {'':<26}" + against_bare(rate, carrier, late["p99_us"], link["miss_rate"], bare["p99_us"],
                                            bare["miss_rate"]))
+        if end["code"] != 0:  # its ticks were run and recorded; say how it ended
+            print(f"   {'':<26}(the run ended with exit {end['code']}: {end['reason']})")
     if not fifo_allowed():
         print("   (SCHED_FIFO refused here: rows with a real-time priority were left out)")
 

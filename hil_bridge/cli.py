@@ -230,7 +230,8 @@ def cmd_soak(args: argparse.Namespace) -> int:
     from hil_bridge.soak import soak
     for key, value in (("--duration", args.duration), ("--every", args.every), ("--bare", args.bare)):
         if not value > 0:
-            raise config.ConfigError("hil soak", key, f"expected a positive number of seconds, got {value:g}")
+            raise config.ConfigError("command line", key, f"expected a positive number of seconds, "
+                                     f"got {value:g}")
     cfg = _load(args, ['run.mode="realtime"', f"run.duration_s={args.duration!r}"])
     out = Path(args.out or f"{cfg.run.out_dir}/soak-{time.strftime('%Y%m%d-%H%M%S')}")
     if out.exists() and any(out.iterdir()):

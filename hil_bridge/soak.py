@@ -8,7 +8,8 @@ miss rate at this rate, now. Every ``--every`` seconds a sampler reads each node
 descriptors from ``/proc`` and the misses so far from the tail of the plant's record, writes a row
 of ``soak.csv`` and prints it. The verdict (:func:`verdict`): after the first minute no node's RSS
 grows by more than 5 MB and no node's descriptors grow; the run's miss rate is at most the bare
-loop's plus 0.1 percentage point; the run completes.
+loop's plus 0.1 percentage point; the run completes. Exit 0 if all hold, else 1 with the reasons
+(130 if interrupted).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import resource
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -23,6 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from hil_bridge.config import Config
+from hil_bridge.exits import Exit
 from hil_bridge.records import read_blocks, read_events, record_rows
 
 ROLES = ("plant", "controller")
@@ -190,7 +193,8 @@ def soak(cfg: Config, out: Path, every_s: float, bare_s: float, warmup_s: float)
     reasons = verdict(samples, bare["miss_rate"], run_miss, code, warmup_s)
     result = {"bare": bare, "run_exit": code, "run_miss_rate": run_miss,
               "lateness": summary.get("link", {}).get("lateness"), "samples": len(samples),
-              "warmup_s": warmup_s, "pass": not reasons, "reasons": reasons}
+              "warmup_s": warmup_s, "pass": not reasons, "reasons": reasons,
+              "soak_peak_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}  # summary included
     (out / "soak.json").write_text(json.dumps(result, indent=1) + "\n")
     late = result["lateness"] or {}
     miss = "-" if run_miss is None else f"{run_miss:.3%}"
@@ -199,7 +203,7 @@ def soak(cfg: Config, out: Path, every_s: float, bare_s: float, warmup_s: float)
           f"{len(samples)} samples in {out / 'soak.csv'}")
     if reasons:
         print("soak: FAIL: " + "; ".join(reasons))
-        return 1
+        return int(Exit.INTERRUPTED) if code == int(Exit.INTERRUPTED) else int(Exit.FAILED)
     print("soak: pass (RSS growth <= 5 MB and no descriptor growth after the first minute; misses within "
           f"the bare loop's + {MISS_PP:g} pp)")
-    return 0
+    return int(Exit.OK)
