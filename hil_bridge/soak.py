@@ -111,7 +111,7 @@ class MissCounter:
                 return 0, 0
             columns = json.loads(header.read_text())["columns"]
             self._cols, self._col = len(columns), columns.index("missed")
-        rows = record_rows(self.base, self._cols)
+        rows = record_rows(self.base)
         for block in read_blocks(self.base, self._cols, self.rows, rows):
             self.missed += int(block[:, self._col].sum())
         self.rows = rows
