@@ -263,5 +263,6 @@ def format_summary(s: dict[str, Any]) -> str:
     dropped = {f"{r}.{k}": v for r, c in link.get("frames", {}).items() for k, v in c.items() if v}
     if dropped:
         lines.append("dropped frames: " + ", ".join(f"{k}={v}" for k, v in sorted(dropped.items())))
+    lines.extend(f"warning: {w}" for w in s.get("warnings", ()))
     lines.append(f"exit {s['exit']['code']}: {s['exit']['reason']}")
     return "\n".join(lines)
