@@ -439,8 +439,10 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
                 rec.write(row)
                 k += 1
                 out.ticks = k
-        except PeerCompleted:
-            pass  # the plant ran all its ticks while this node was behind: the run is complete
+        except PeerCompleted as end:
+            # The plant ran all its ticks while this node was behind: the run is complete, and
+            # its ticks are the plant's (the ticks it jumped over have no row in its record).
+            out.ticks = max(out.ticks, end.ticks)
         finally:
             out.wall_s = time.perf_counter() - t0
 

@@ -79,8 +79,16 @@ def _plant_analysis(run_dir: Path, plant: _Header | None, ctrl: _Header | None,
 
 
 def _tracking(ctrl: _Header, truth: _Header, ticks: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Tracking metrics of every referenced axis and effort of every command, block by block."""
-    rows = min(ticks, ctrl.rows, truth.rows)  # a killed node's record ends at its last flush
+    """Tracking metrics of every referenced axis and effort of every command, block by block.
+
+    Taken at the controller's rows. A real-time controller that jumped over ticks has no row
+    for them, so the truth is then read at the ticks of its rows, not row for row."""
+    limit = min(ticks, truth.rows)  # a killed node's record ends at its last flush
+    tick_i = ctrl.col("tick")
+    c_ticks = load_record(ctrl.base, mmap=True).data[:, tick_i] if ctrl.rows else np.zeros(0)
+    rows = int(np.searchsorted(c_ticks, limit))  # the controller's rows whose tick the truth has
+    gaps = rows > 0 and c_ticks[rows - 1] != rows - 1
+    truth_rows = load_record(truth.base, mmap=True).data if gaps else None
     axes = {}
     for col in ctrl.groups.get("references", ()):
         axis = col[: -len("_ref")] if col.endswith("_ref") else None
@@ -89,7 +97,14 @@ def _tracking(ctrl: _Header, truth: _Header, ticks: int) -> tuple[dict[str, Any]
     commands = {col: (ctrl.col(col), metrics.Effort()) for col in ctrl.groups.get("outputs", ())}
     ti = ctrl.col("t_s")
     same = truth.base == ctrl.base
-    for c, tr in zip(ctrl.blocks(rows), ctrl.blocks(rows) if same else truth.blocks(rows)):
+    truths = truth.blocks(rows)  # row for row, when the controller has a row for every tick
+    for c in ctrl.blocks(rows):
+        if same:
+            tr = c
+        elif truth_rows is not None:
+            tr = truth_rows[c[:, tick_i].astype(np.int64)]
+        else:
+            tr = next(truths)
         t = c[:, ti]
         for ri, yi, acc in axes.values():
             acc.feed(t, c[:, ri], tr[:, yi])

@@ -224,3 +224,31 @@ def test_a_crash_is_recorded_as_a_crash(tmp_path: Path, command: str, key: str, 
         assert len(plant) == 6 and plant["U1"][-1] == 0.0 and plant["U1"][-2] > 0.0  # the safe-state row
     summary = json.loads((run / "summary.json").read_text())
     assert summary["exit"]["code"] == 1
+
+
+def test_the_summary_reads_a_controller_that_skipped_ticks_at_its_own_ticks(tmp_path: Path) -> None:
+    """A real-time controller with no row for the ticks it jumped over: its reference is compared
+    with the truth at the same tick, not at the same row (which would be a later tick)."""
+    from hil_bridge.records import Recorder
+    from hil_bridge.summary import summarize
+    ticks = 40
+    z = [0.01 * k * k for k in range(ticks)]  # the truth, different at every tick
+    plant = Recorder(tmp_path / "plant", SignalTable.of(("tick", "1"), ("t_s", "s"), ("lateness_ns", "ns"),
+                                                        ("rtt_ns", "ns"), ("missed", "1"), ("z", "m")),
+                     ("lateness_ns", "rtt_ns", "missed"))
+    for k in range(ticks):
+        plant.write([k, k / 100, 0, 1000, 0, z[k]])
+    plant.close()
+    ctrl = Recorder(tmp_path / "controller", SignalTable.of(("tick", "1"), ("t_s", "s"), ("compute_ns", "ns"),
+                                                            ("z_ref", "m"), ("U1", "N")), ("compute_ns",),
+                    {"groups": {"references": ["z_ref"], "outputs": ["U1"]}})
+    answered = [k for k in range(ticks) if k not in (7, 8, 9, 20)]  # four ticks skipped
+    for k in answered:
+        ctrl.write([k, k / 100, 0, z[k], 1.0])  # tracks the truth exactly at its own ticks
+    ctrl.close()
+    for role in ("plant", "controller"):
+        (tmp_path / f"{role}.node.json").write_text(json.dumps(
+            {"role": role, "exit_code": 0, "reason": "completed", "ticks": ticks, "wall_s": 0.4}))
+    s = summarize(tmp_path, "realtime", 100)
+    assert s["ticks"] == ticks
+    assert s["metrics"]["z"]["max_abs_error"] == 0.0 and s["metrics"]["z"]["iae"] == 0.0
