@@ -6,11 +6,14 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import pytest
@@ -77,6 +80,21 @@ def wait_for(predicate: object, timeout: float, what: str) -> None:
             return
         time.sleep(0.02)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def ipc_endpoint() -> str:
+    return f"ipc:///tmp/hil-test-{uuid.uuid4().hex[:12]}.sock"
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def outcome(run: Path, role: str = "plant") -> dict[str, Any]:
+    """How a node ended: its ``ROLE.node.json``."""
+    return json.loads((run / f"{role}.node.json").read_text())  # type: ignore[no-any-return]
 
 
 def node_pid(run: Path, role: str) -> int | None:

@@ -10,7 +10,6 @@ import json
 import os
 import signal
 import socket
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -23,8 +22,10 @@ from conftest import (
     Processes,
     equals_offline,
     events,
+    free_tcp_port,
     hil,
     hostile_frames,
+    ipc_endpoint,
     node_pid,
     record_rows,
     wait_for,
@@ -38,16 +39,6 @@ FAST_TIMEOUT = ("--set", "link.timeout_s=0.5")
 
 def summary(run: Path) -> dict:  # type: ignore[type-arg]
     return json.loads((run / "summary.json").read_text())  # type: ignore[no-any-return]
-
-
-def ipc_endpoint() -> str:
-    return f"ipc:///tmp/hil-test-{uuid.uuid4().hex[:12]}.sock"
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def test_lockstep_run_equals_the_offline_run_bit_for_bit(tmp_path: Path) -> None:

@@ -5,7 +5,6 @@ either PX4 loop recorded as one."""
 
 from __future__ import annotations
 
-import json
 import secrets
 import select
 import socket
@@ -19,7 +18,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from conftest import CONFIGS, Processes, events, hil
+from conftest import CONFIGS, Processes, events, hil, outcome
 from hil_bridge.mavlink import SIGNING_EPOCH, MavlinkCodec
 from hil_bridge.records import load_record
 from plant_node.multirotor import MultirotorParams
@@ -58,11 +57,6 @@ def autopilot_mav(key: bytes | None = None, timestamp: int | None = None) -> Any
 
 def answer(mav: Any, time_usec: int) -> bytes:
     return bytes(mav.hil_actuator_controls_encode(time_usec, [THRUST] * 4 + [0.0] * 12, 129, 1).pack(mav))
-
-
-def node(out: Path, role: str = "plant") -> dict[str, Any]:
-    result: dict[str, Any] = json.loads((out / f"{role}.node.json").read_text())
-    return result
 
 
 # -- the codec alone ----------------------------------------------------------------------------
@@ -175,7 +169,7 @@ def test_udp_datagrams_are_parsed_alone_and_bound_to_one_peer(tmp_path: Path, pr
         assert not select.select([stranger], [], [], 0)[0]  # it was never answered
     first = answered[0] // STEP_US
     assert answered == [(first + k) * STEP_US for k in range(300 - first)]  # one answer per step
-    frames = node(out)["frames"]
+    frames = outcome(out)["frames"]
     assert frames.get("truncated") == 1 and frames.get("own") == reflected[0] and frames.get("foreign") == 2
     assert len(load_record(out / "plant")) == 300
 
@@ -224,7 +218,7 @@ def test_a_badly_signed_message_mid_run_is_counted_and_the_run_goes_on(
     _, err = plant.communicate(timeout=30)
     assert plant.returncode == 0, err
     assert answered == [k * STEP_US for k in range(100)]
-    assert node(out)["frames"].get("bad_signature") == 1
+    assert outcome(out)["frames"].get("bad_signature") == 1
 
 
 # -- a run that never reaches lockstep ----------------------------------------------------------
@@ -243,7 +237,7 @@ def test_different_keys_over_udp_fail_and_name_signing(tmp_path: Path, procs: Pr
     _, err = plant.communicate(timeout=60)
     ctrl.communicate(timeout=60)
     assert plant.returncode == 3, err
-    reason = node(tmp_path / "p")["reason"]
+    reason = outcome(tmp_path / "p")["reason"]
     assert "lockstep" in reason and "signature" in reason and "signing_key_file" in reason
     assert ctrl.returncode == 3
     rec = load_record(tmp_path / "p" / "plant")
@@ -261,7 +255,7 @@ def test_the_free_run_phase_gives_up_after_the_start_up_timeout(tmp_path: Path, 
         sock.sendall(bytes(mav.heartbeat_encode(2, 0, 0, 0, 4).pack(mav)))
         _, err = plant.communicate(timeout=30)
     assert plant.returncode == 3 and "no HIL_ACTUATOR_CONTROLS within 2 s" in err
-    assert "lockstep" in node(out)["reason"]
+    assert "lockstep" in outcome(out)["reason"]
 
 
 # -- the controller's time ----------------------------------------------------------------------
@@ -307,7 +301,7 @@ def test_the_controller_takes_its_time_from_the_lockstep_step(tmp_path: Path, pr
             ctrl.communicate(timeout=30)
     assert ctrl.returncode == 0
     assert answered == [k * STEP_US for k in range(50)]
-    assert node(tmp_path / "c", "controller")["frames"].get("bad_time") == 2
+    assert outcome(tmp_path / "c", "controller")["frames"].get("bad_time") == 2
 
 
 # -- a crash in either loop ---------------------------------------------------------------------
@@ -347,7 +341,7 @@ def test_a_crash_in_a_px4_loop_is_recorded_as_one(tmp_path: Path, monkeypatch: p
     run = tmp_path / "run"
     r = hil("run", str(MAV), "--out", str(run), "--set", "run.duration_s=1.0", "--set", setting)
     assert r.returncode != 0
-    result = node(run, role)
+    result = outcome(run, role)
     assert result["exit_code"] not in (0, 3) and "IndexError: " in result["reason"]
     assert "exhausted" in result["reason"] and result["reason"] != "completed"
     crashed = [e for e in events(run) if e["source"] == role and e["event"] == "crashed"]

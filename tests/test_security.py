@@ -23,7 +23,17 @@ import msgpack
 import pytest
 import zmq
 
-from conftest import QUAD, Processes, equals_offline, events, hil, wait_for
+from conftest import (
+    QUAD,
+    Processes,
+    equals_offline,
+    events,
+    free_tcp_port,
+    hil,
+    ipc_endpoint,
+    outcome,
+    wait_for,
+)
 from hil_bridge import config
 from hil_bridge.auth import RUN_SECRET_ENV, new_run_secret
 from hil_bridge.codec import control
@@ -32,20 +42,6 @@ from hil_bridge.link import Link
 
 SHORT = ("--set", "run.duration_s=1.0")
 QUICK_GIVE_UP = ("--set", "link.connect_timeout_s=3.0")
-
-
-def ipc_endpoint() -> str:
-    return f"ipc:///tmp/hil-test-{uuid.uuid4().hex[:12]}.sock"
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def node(run: Path, role: str) -> dict[str, Any]:
-    return json.loads((run / f"{role}.node.json").read_text())  # type: ignore[no-any-return]
 
 
 def good_hello(**extra: Any) -> bytes:
@@ -114,7 +110,7 @@ def test_a_rogue_connected_first_cannot_become_the_peer(tmp_path: Path, procs: P
     finally:
         rogue.close()
     assert "welcome" not in rogue.kinds() and isinstance(challenge, bytes)
-    assert node(run, "plant")["frames"] == {"unauthenticated": 3, "schema": 1}  # 2 rejects, the bye
+    assert outcome(run, "plant")["frames"] == {"unauthenticated": 3, "schema": 1}  # 2 rejects, the bye
     assert equals_offline(QUAD, run, *SHORT)
 
 
@@ -170,7 +166,7 @@ def test_a_node_alone_is_not_stopped_by_a_bye_or_another_schema(tmp_path: Path, 
             assert p.returncode == 0
     finally:
         rogue.close()
-    assert node(run, "plant")["frames"] == {"unauthenticated": 1, "schema": 1}
+    assert outcome(run, "plant")["frames"] == {"unauthenticated": 1, "schema": 1}
     assert equals_offline(QUAD, run, *SHORT)
 
 
@@ -225,7 +221,7 @@ def test_the_unix_transport_drops_a_connection_of_another_uid(tmp_path: Path, pr
         os.kill(pid, signal.SIGKILL)
         os.waitpid(pid, 0)
         os.close(ready)
-    assert node(run, "plant")["frames"] == {"other_uid": 1}
+    assert outcome(run, "plant")["frames"] == {"other_uid": 1}
     assert equals_offline(QUAD, run, *SHORT, *unix)
 
 
@@ -268,7 +264,7 @@ def test_an_allowed_controller_runs_over_curve(tmp_path: Path, procs: Processes,
     for p in (plant, ctrl):
         _, err = p.communicate(timeout=60)
         assert p.returncode == 0, err
-    assert node(run, "plant")["frames"] == {} and node(run, "controller")["frames"] == {}
+    assert outcome(run, "plant")["frames"] == {} and outcome(run, "controller")["frames"] == {}
     assert equals_offline(QUAD, run, *SHORT)
 
 
@@ -287,7 +283,7 @@ def test_a_controller_without_an_allowed_key_never_gets_through(tmp_path: Path, 
     _, ctrl_err = ctrl.communicate(timeout=60)
     assert plant.returncode == 3 and "no controller answered" in plant_err
     assert ctrl.returncode == 3 and "no plant answered" in ctrl_err
-    frames = node(run / "p", "plant")["frames"]
+    frames = outcome(run / "p", "plant")["frames"]
     frames.pop("disconnected", None)  # its connection attempts, cut by libzmq: no message got in
     if controller == "stranger":
         assert set(frames) == {"curve_denied"} and frames["curve_denied"] >= 1
@@ -316,7 +312,7 @@ def test_a_curve_plant_is_not_reached_by_a_rogue_in_clear(tmp_path: Path, procs:
         rogue.read(0.2)
     finally:
         rogue.close()
-    frames = node(run, "plant")["frames"]
+    frames = outcome(run, "plant")["frames"]
     assert rogue.got == [] and set(frames) <= {"disconnected"}  # its connections cut, no message in
     assert equals_offline(QUAD, run, *SHORT)
 

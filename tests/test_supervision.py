@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import QUAD, ROOT, Processes, events, node_pid, record_rows, wait_for
+from conftest import QUAD, ROOT, Processes, events, node_pid, outcome, record_rows, wait_for
 from hil_bridge import config
 from hil_bridge.link import open_link
 from hil_bridge.records import load_record
@@ -31,10 +31,6 @@ TRANSPORTS = pytest.mark.parametrize("transport", ["zmq", "unix"])
 def endpoint(transport: str) -> str:
     scheme, suffix = ("unix", "unix") if transport == "unix" else ("ipc", "sock")
     return f"{scheme}:///tmp/hil-test-{uuid.uuid4().hex[:12]}.{suffix}"
-
-
-def node(run: Path, role: str) -> dict:  # type: ignore[type-arg]
-    return json.loads((run / f"{role}.node.json").read_text())  # type: ignore[no-any-return]
 
 
 def start_pair(procs: Processes, tmp_path: Path, transport: str, *sets: str) -> tuple[
@@ -69,12 +65,12 @@ def test_a_run_whose_controller_lags_at_the_end_completes_on_both_ends(
         os.kill(pid, signal.SIGCONT)
     plant.communicate(timeout=60)
     ctrl.communicate(timeout=60)
-    assert (plant.returncode, ctrl.returncode) == (0, 0), (node(prun, "plant"), node(crun, "controller"))
-    assert node(prun, "plant")["reason"] == node(crun, "controller")["reason"] == "completed"
+    assert (plant.returncode, ctrl.returncode) == (0, 0), (outcome(prun), outcome(crun, "controller"))
+    assert outcome(prun, "plant")["reason"] == outcome(crun, "controller")["reason"] == "completed"
     end = next(e for e in events(prun) if e["event"] == "end")
     assert end["confirmed"] is True and end["ticks"] == 1000
-    answered = node(crun, "controller")["ticks"]
-    assert node(crun, "controller")["frames"].get("skipped", 0) > 0 or answered < 1000
+    assert outcome(crun, "controller")["ticks"] == 1000  # the plant's, though it answered fewer
+    assert outcome(crun, "controller")["frames"].get("skipped", 0) > 0
 
 
 def test_a_realtime_controller_answers_the_newest_frame(tmp_path: Path) -> None:
@@ -125,7 +121,7 @@ def test_a_stalled_controller_is_lost_within_the_timeout_in_real_time(
     finally:
         os.kill(pid, signal.SIGCONT)
     assert plant.returncode == 3
-    reason = node(prun, "plant")["reason"]
+    reason = outcome(prun, "plant")["reason"]
     assert "controller" in reason and ("no message" in reason or "took no message" in reason), reason
     rows = load_record(prun / "plant")
     assert rows["U1"][-1] == 0.0  # the safe-state row: rotors off
@@ -165,10 +161,10 @@ def test_a_plant_killed_before_the_handshake_leaves_both_outcomes(tmp_path: Path
     assert "plant process failed (killed by SIGKILL)" in err
     stops = [e for e in events(run) if e["source"] == "launcher" and e["event"] == "child_stopped"]
     assert [(e["role"], e["signal"]) for e in stops] == [("controller", "SIGTERM")]
-    ctrl = node(run, "controller")
+    ctrl = outcome(run, "controller")
     assert ctrl["exit_code"] == 130 and ctrl["reason"] == "interrupted by SIGTERM"
     assert not any(e["event"] == "handshake" for e in events(run))
-    plant = node(run, "plant")
+    plant = outcome(run, "plant")
     assert plant["exit_code"] == -9 and plant["written_by"] == "launcher"
 
 
@@ -214,9 +210,9 @@ def test_a_crash_is_recorded_as_a_crash(tmp_path: Path, command: str, key: str, 
                     "--set", "run.duration_s=0.5")
     assert done.returncode == 1, done.stderr
     role = "offline" if command == "sim" else ("plant" if key.startswith("plant") else "controller")
-    outcome = node(run, role)
-    assert outcome["exit_code"] == 1 and outcome["reason"].startswith(f"internal error: {error}")
-    assert outcome["ticks"] == 5
+    ended = outcome(run, role)
+    assert ended["exit_code"] == 1 and ended["reason"].startswith(f"internal error: {error}")
+    assert ended["ticks"] == 5
     crashed = [e for e in events(run) if e["event"] == "crashed"]
     assert len(crashed) == 1 and error in str(crashed[0]["reason"]) and crashed[0]["source"] == role
     if role != "controller":
