@@ -7,6 +7,7 @@ pauses they impose are long against the link's timeouts so that a loaded machine
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -15,6 +16,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -46,6 +48,20 @@ def start_pair(procs: Processes, tmp_path: Path, transport: str, *sets: str) -> 
     return plant, ctrl, prun, crun
 
 
+@contextlib.contextmanager
+def paused_controller(prun: Path, crun: Path, rows: int) -> Iterator[None]:
+    """Once the plant has recorded ``rows`` rows, the controller is stopped (SIGSTOP) for the
+    block, and continued (SIGCONT) after it whatever happens."""
+    wait_for(lambda: record_rows(prun, "plant") > rows and node_pid(crun, "controller"), 60, "the run")
+    pid = node_pid(crun, "controller")
+    assert pid is not None
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
 @TRANSPORTS
 def test_a_run_whose_controller_lags_at_the_end_completes_on_both_ends(
         tmp_path: Path, procs: Processes, transport: str) -> None:
@@ -53,16 +69,10 @@ def test_a_run_whose_controller_lags_at_the_end_completes_on_both_ends(
     controller wakes: both exit 0, and the controller jumped over the ticks it had missed."""
     plant, ctrl, prun, crun = start_pair(procs, tmp_path, transport, 'run.mode="realtime"',
                                          "run.duration_s=1.0", "link.timeout_s=5.0")
-    wait_for(lambda: record_rows(prun, "plant") > 20 and node_pid(crun, "controller"), 60, "the run to start")
-    pid = node_pid(crun, "controller")
-    assert pid is not None
-    os.kill(pid, signal.SIGSTOP)
-    try:
+    with paused_controller(prun, crun, rows=20):
         # The plant's clock runs on: its last tick, then its end, come while the controller sleeps.
         wait_for(lambda: any(e["event"] == "ticks_done" for e in events(prun)) or plant.poll() is not None,
                  60, "the plant to end its ticks")
-    finally:
-        os.kill(pid, signal.SIGCONT)
     plant.communicate(timeout=60)
     ctrl.communicate(timeout=60)
     assert (plant.returncode, ctrl.returncode) == (0, 0), (outcome(prun), outcome(crun, "controller"))
@@ -112,14 +122,8 @@ def test_a_stalled_controller_is_lost_within_the_timeout_in_real_time(
     controller, while the controller is still stopped: no send blocks it past ``timeout_s``."""
     plant, ctrl, prun, crun = start_pair(procs, tmp_path, transport, 'run.mode="realtime"',
                                          "run.duration_s=600.0", "link.timeout_s=3.0")
-    wait_for(lambda: record_rows(prun, "plant") > 200 and node_pid(crun, "controller"), 60, "the run to fly")
-    pid = node_pid(crun, "controller")
-    assert pid is not None
-    os.kill(pid, signal.SIGSTOP)
-    try:
+    with paused_controller(prun, crun, rows=200):
         plant.communicate(timeout=60)  # the controller stays stopped until the plant has ended
-    finally:
-        os.kill(pid, signal.SIGCONT)
     assert plant.returncode == 3
     reason = outcome(prun, "plant")["reason"]
     assert "controller" in reason and ("no message" in reason or "took no message" in reason), reason
