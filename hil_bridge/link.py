@@ -323,8 +323,16 @@ class Link:
         ``newest`` (a real-time controller) any frame from ``tick`` on is taken, and then the
         newest of those already waiting: a frame the peer could not send, or ticks this node
         fell behind by, are jumped over and counted ``skipped``, so that it answers the present.
-        A controller learns here that the plant has ended the run (:class:`PeerCompleted`).
+        A controller learns here that the plant has ended the run (:class:`PeerCompleted`); the
+        ticks from ``tick`` to the end, never answered, count as ``skipped`` too.
         """
+        try:
+            return self._wait_data(tick, deadline_ns, newest)
+        except PeerCompleted as end:
+            self.counters["skipped"] += max(0, end.ticks - tick)
+            raise
+
+    def _wait_data(self, tick: int, deadline_ns: int | None, newest: bool) -> Frame | None:
         while True:
             msg = self.receive(deadline_ns)
             if msg is None:
