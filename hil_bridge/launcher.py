@@ -81,7 +81,7 @@ def auto_endpoint(cfg: Config, private: bool) -> str:
     scheme, suffix = ("unix://", ".unix") if cfg.link.transport == "unix" else ("ipc://", ".sock")
     if private:  # in a directory of its own, mode 0700: no other user can reach the socket file
         folder = tempfile.mkdtemp(prefix="hil-")
-        atexit.register(shutil.rmtree, folder, ignore_errors=True)
+        atexit.register(shutil.rmtree, folder, ignore_errors=True)  # if launch returns before its run
         return f"{scheme}{folder}/link{suffix}"
     return f"{scheme}/tmp/hil-{cfg.run.name}{suffix}"
 
@@ -137,8 +137,7 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     first_failure: tuple[str, int] | None = None
     failed_at = 0.0
-    signalled: dict[str, signal.Signals] = {}
-    """The last signal the launcher itself sent each node: each is sent once, never repeated."""
+    signalled: dict[str, signal.Signals] = {}  # the last signal sent to each node: each sent once
     try:
         for role in ("plant", "controller"):
             if interrupted:
@@ -179,8 +178,8 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
         for s, h in old.items():
             signal.signal(s, h)
         private = endpoint.partition("://")[2] if cfg.link.endpoint == "auto" else ""
-        if private and os.path.exists(private):
-            os.unlink(private)
+        if private:  # the run's own socket folder (auto_endpoint), not left until this process exits
+            shutil.rmtree(os.path.dirname(private), ignore_errors=True)
 
     for role, p in procs.items():
         _node_left(run_dir, role, p.returncode)

@@ -35,7 +35,7 @@ MAX_WIRE_BYTES = 16 * 1024 * 1024
 """What libzmq itself accepts in one message (ZMQ_MAXMSGSIZE): a bound on the memory one message
 can claim. Messages between :data:`MAX_FRAME_BYTES` and this are read and counted ``oversize``;
 a sender of anything larger has its connection cut by libzmq, which the plant counts
-``connections_cut`` (a socket monitor's disconnect events)."""
+``disconnected`` (a socket monitor's disconnect events)."""
 
 
 class LinkError(Exception):
