@@ -38,6 +38,16 @@ MAX_PLANT_RATE_HZ = 100_000_000
 """10 ns sub-steps: a hundred times finer than the 1 us that resolves switching instants in the
 SAPF configs. At the quadrotor's measured 5 us per RK4 sub-step, finer steps would run more
 than 500 times slower than real time."""
+MAX_PARTICLES = 1_000
+"""The compiled swarm holds every particle's record at once (particles x ticks x columns x 8 bytes:
+about 4.8 GB for 1 000 particles of the 20 s helix at 1 kHz, 30 columns); the literature's swarms
+are 20-50 particles, so more than this is a typo."""
+MAX_ITERATIONS = 100_000
+"""At the helix's 0.3 s per offline run, 100 000 iterations of the default 20 particles take a week
+on one CPU: beyond that is a typo, not a tuning."""
+MAX_WORKERS = 1024
+"""Worker processes on this machine (or tasks in flight on a scheduler): each is an interpreter of
+about 100 MB, so 1024 already asks for 100 GB."""
 RECORD_BUDGET_BYTES = 32 * 2**30
 """The largest run: ticks x record columns (both records) x 8 bytes. Records are written whole
 into the run folder and ``hil report``/``compare``/``export`` read each whole into memory, so
@@ -91,8 +101,8 @@ class TuneSection:
     """Length of each tuning run (0: the run's own ``run.duration_s``); the tuned config keeps
     the run's duration."""
     method: str = field(default="pso", metadata={"choices": ("pso", "de")})
-    particles: int = field(default=20, metadata={"min": 2})
-    iterations: int = field(default=30, metadata={"min": 1})
+    particles: int = field(default=20, metadata={"min": 2, "max": MAX_PARTICLES})
+    iterations: int = field(default=30, metadata={"min": 1, "max": MAX_ITERATIONS})
     seed: int = field(default=0, metadata={"min": 0})
     inertia_start: float = field(default=0.9, metadata={"min": 0.0})
     inertia_end: float = field(default=0.4, metadata={"min": 0.0})
@@ -102,7 +112,7 @@ class TuneSection:
     """Use Clerc's constriction form (chi = 0.7298, c1 = c2 = 1.49618) instead of the schedule."""
     velocity_limit: float = field(default=0.2, metadata={"min_exclusive": 0.0, "max": 1.0})
     """Largest speed per iteration, as a fraction of each variable's range."""
-    workers: int = field(default=2, metadata={"min": 1})
+    workers: int = field(default=2, metadata={"min": 1, "max": MAX_WORKERS})
 
 
 @dataclass(frozen=True)

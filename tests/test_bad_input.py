@@ -198,3 +198,12 @@ def test_compare_of_runs_with_no_record_in_common_is_not_identical(tmp_path: Pat
     assert text.startswith("nothing to compare")
     r = hil("compare", "--exact", str(tmp_path / "a"), str(tmp_path / "b"))
     assert r.returncode == 1 and "nothing to compare" in r.stdout
+
+
+@pytest.mark.parametrize("key,value,bound", [("tune.particles", "1001", "<= 1000"),
+                                             ("tune.iterations", "100001", "<= 100000"),
+                                             ("tune.workers", "1025", "<= 1024")])
+def test_a_tuning_beyond_what_a_machine_holds_is_refused(key: str, value: str, bound: str) -> None:
+    out = hil("check", str(QUAD), "--set", f"{key}={value}")
+    assert out.returncode == 2, out.stdout
+    assert f"{key}: expected a value {bound}, got {value}" in out.stderr
