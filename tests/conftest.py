@@ -35,7 +35,7 @@ settings.register_profile("deep", max_examples=20_000, deadline=None, database=N
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
-IN_PROCESS = frozenset({"check", "sim", "compare", "report", "export", "keys"})
+IN_PROCESS = frozenset({"check", "sim", "compare", "report", "export", "keys", "linear"})
 """The ``hil`` commands that start no process and open no socket: :func:`hil` runs them in the
 test's own process, which saves the start-up of an interpreter (about 0.8 s each)."""
 
@@ -43,8 +43,8 @@ test's own process, which saves the start-up of an interpreter (about 0.8 s each
 def hil(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
     """Run the ``hil`` command to completion: a command of :data:`IN_PROCESS` in this process, any
     other as a process of its own (bounded by ``timeout``, in seconds)."""
-    if args and args[0] in IN_PROCESS:
-        return hil_here(*args)
+    if args and (args[0] in IN_PROCESS or (args[0] == "table" and "--hil" not in args)):
+        return hil_here(*args)  # ``hil table`` without ``--hil`` runs its configs offline, here
     return hil_process(*args, timeout=timeout)
 
 

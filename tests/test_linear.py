@@ -8,9 +8,6 @@ by differences, crossings, eigenvalue checks. Each closed form is derived in its
 from __future__ import annotations
 
 import math
-import os
-import subprocess
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,14 +16,12 @@ from typing import Any, ClassVar
 import numpy as np
 import pytest
 
-from conftest import CONFIGS, ROOT
+from conftest import CONFIGS, hil
 from hil_bridge import config
 from hil_bridge.analysis.linear import LinearMargins, NotLinearisable, linear_margins
 from hil_bridge.core.constants import GRAVITY_M_S2
 from hil_bridge.core.protocols import ConfigTypes
 from hil_bridge.core.signals import SignalTable
-
-HERE = os.path.dirname(__file__)
 
 
 @dataclass(frozen=True)
@@ -294,13 +289,11 @@ def test_a_switching_law_is_refused_naming_the_input() -> None:
 
 
 def test_hil_linear_refuses_a_switching_law_with_exit_2(tmp_path: Path) -> None:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([HERE, os.environ.get("PYTHONPATH", "")])}
     src = tmp_path / "relay.toml"
     src.write_text('[run]\nduration_s = 1.0\ncontrol_rate_hz = 100\n\n'
                    '[plant]\nmodel = "test_linear:IntegratorAtRest"\nrate_hz = 100\n\n'
                    '[controller]\nlaw = "test_linear:RelayLaw"\n')
-    out = subprocess.run([sys.executable, "-m", "hil_bridge.cli", "linear", str(src)],
-                         capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
+    out = hil("linear", str(src))
     assert out.returncode == 2, out.stderr
     assert f"hil linear: {src}: (plant/controller): expected a loop that can be linearised" in out.stderr
     assert "not differentiable in measured x" in out.stderr
@@ -324,9 +317,7 @@ def test_quadrotor_smc_is_linearised_through_its_smooth_part() -> None:
 
 
 def test_hil_linear_prints_the_margins_of_the_pid_cascade() -> None:
-    out = subprocess.run([sys.executable, "-m", "hil_bridge.cli", "linear",
-                          str(CONFIGS / "quadrotor-pid.toml")], capture_output=True, text=True, timeout=120,
-                         cwd=ROOT)
+    out = hil("linear", str(CONFIGS / "quadrotor-pid.toml"))
     assert out.returncode == 0, out.stderr
     lines = {line.split()[0] + " " + line.split()[1]: line for line in out.stdout.splitlines()
              if line.startswith(("delay margin", "jitter margin"))}
