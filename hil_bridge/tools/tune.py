@@ -15,7 +15,6 @@ import math
 import multiprocessing
 import os
 import sys
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -203,21 +202,22 @@ def tune(cfg: Config, config_path: Path, method: str | None = None, quiet: bool 
     rng = np.random.default_rng(t.seed)
     evaluator = SwarmEvaluator(cfg, t.workers)
     history: list[float] = []
-    started = time.perf_counter()
     paths: tuple[Path, Path] = tuned_paths(config_path, out)
     best_cost = math.inf
+
+    from tqdm import tqdm
+    bar = tqdm(total=t.iterations, unit="it", disable=quiet, file=sys.stderr, dynamic_ncols=True,
+               desc=method)
 
     def progress(it: int, best: np.ndarray, cost: float) -> None:
         nonlocal paths, best_cost
         history.append(cost)
         best_cost = cost
         paths = write_result(cfg, config_path, keys, list(best), cost, history, method, out)
-        if not quiet:
-            done = int(30 * it / t.iterations)
-            how = ("compiled swarm" if evaluator.batched_evaluations == evaluator.evaluations
-                   else f"{t.workers} process{'es' if t.workers > 1 else ''}")
-            print(f"\r{method} [{'#' * done}{'.' * (30 - done)}] {it}/{t.iterations}  best {cost:.6g}  "
-                  f"{time.perf_counter() - started:.0f} s ({how})", end="", file=sys.stderr, flush=True)
+        how = ("compiled swarm" if evaluator.batched_evaluations == evaluator.evaluations
+               else f"{t.workers} process{'es' if t.workers > 1 else ''}")
+        bar.set_postfix_str(f"best {cost:.6g} ({how})", refresh=False)
+        bar.update(it - bar.n)  # the iteration reached (0 is the initial swarm's best)
 
     try:
         if method == "pso":
@@ -238,6 +238,5 @@ def tune(cfg: Config, config_path: Path, method: str | None = None, quiet: bool 
                                    workers=lambda f, xs: list(evaluator(np.asarray(list(xs)))), init="random")
     finally:
         evaluator.close()
-        if not quiet:
-            print(file=sys.stderr)
+        bar.close()
     return paths[0], paths[1], best_cost
