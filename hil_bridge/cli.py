@@ -120,6 +120,83 @@ def _node(args: argparse.Namespace, role: str) -> int:
     return outcome.code
 
 
+def _mission(path: str) -> tuple[list[tuple[float, float, float]], float]:
+    """A mission file: ``waypoints = [[NORTH_M, EAST_M, UP_M], ...]`` (from home) and an optional
+    ``acceptance_radius_m``; ConfigError naming the file and key."""
+    import tomllib
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ConfigError(path, "--mission", f"expected a readable TOML file: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(path, "--mission", f"expected TOML: {exc}") from None
+    unknown = set(doc) - {"waypoints", "acceptance_radius_m"}
+    if unknown:
+        raise ConfigError(path, sorted(unknown)[0], "expected only waypoints and acceptance_radius_m")
+    wps = doc.get("waypoints")
+    def number(v: object) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+    if not isinstance(wps, list) or not wps or not all(
+            isinstance(w, list) and len(w) == 3 and all(number(v) for v in w) for w in wps):
+        raise ConfigError(path, "waypoints", "expected a list of [north_m, east_m, up_m] from home, "
+                          "at least one")
+    if not all(0.5 <= w[2] <= 100 for w in wps):
+        raise ConfigError(path, "waypoints", "expected each up_m between 0.5 and 100 m")
+    radius = doc.get("acceptance_radius_m", 0.5)
+    if not number(radius) or not radius > 0:
+        raise ConfigError(path, "acceptance_radius_m", f"expected a positive number of metres, "
+                          f"got {radius!r}")
+    return [(float(a), float(b), float(c)) for a, b, c in wps], float(radius)
+
+
+def cmd_px4(args: argparse.Namespace) -> int:
+    from hil_bridge.analysis.summary import format_summary, summarize
+    from hil_bridge.run import autopilot
+    from hil_bridge.run.gcs import Waypoint
+    from hil_bridge.run.launcher import new_run_dir, write_config
+    build = autopilot.px4_build(args.px4 or os.environ.get(autopilot.PX4_SITL_ENV))
+    params = autopilot.read_params(args.params, build) if args.params else {}
+    waypoints, radius = _mission(args.mission) if args.mission else ([], 0.5)
+    script = "mission" if args.mission else args.script
+    if script == "mission" and not waypoints:
+        raise ConfigError("command line", "--mission", "expected a mission file for --script mission")
+    if not args.hold >= 0:
+        raise ConfigError("command line", "--hold", f"expected seconds >= 0, got {args.hold:g}")
+    cfg = _load(args)
+    if cfg.link.transport != "mavlink":
+        raise ConfigError(args.config, "link.transport", 'expected "mavlink" (PX4\'s simulator interface), '
+                          f"got {cfg.link.transport!r}")
+    reservation = autopilot.reserve_instance(args.instance)
+    try:
+        ports = autopilot.Px4Ports(reservation.instance)
+        cfg = _load(args, [f'link.endpoint="tcp:127.0.0.1:{ports.simulator_tcp}"',
+                           f"link.autopilot_system_id={ports.system_id}"])
+        run_dir = new_run_dir(cfg, args.out)
+        config_path = write_config(cfg, run_dir)
+    except BaseException:
+        reservation.release()
+        raise
+    if not args.quiet:
+        print(f"hil px4: PX4 instance {ports.instance} ({build.folder}), simulator port "
+              f"{ports.simulator_tcp}, ground station on udp {ports.gcs_udp}; run folder {run_dir}",
+              flush=True)
+    verdict = autopilot.fly(run_dir, config_path, build, reservation, params, script, args.hold,
+                            cfg.link.connect_timeout_s, cfg.link.timeout_s,
+                            [Waypoint(*w) for w in waypoints], radius)
+    summary = summarize(run_dir, cfg.run.mode, cfg.run.control_rate_hz, cfg.run.name, cfg.hash,
+                        verdict=(verdict.code, verdict.reason))
+    if (run_dir / "plant.json").exists():
+        from hil_bridge.tools.report import report
+        for _ in report(run_dir):
+            pass
+    if not args.quiet:
+        print(format_summary(summary))
+        print(f"run folder: {run_dir}")
+    if verdict.code:
+        print(f"hil px4: {verdict.reason}\n  records kept in {run_dir}", file=sys.stderr)
+    return verdict.code
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from hil_bridge.analysis.summary import format_summary, summarize
     from hil_bridge.run.cores import simulate
@@ -305,6 +382,23 @@ def parser() -> argparse.ArgumentParser:
         p.add_argument("--cpu", type=int, help=f"pin to this CPU (overrides {role}.cpu)")
         p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
         p.set_defaults(func=lambda a, r=role: _node(a, r))
+
+    p = sub.add_parser("px4", help="fly a PX4 SITL build against the plant: plant, PX4 and our ground "
+                       "station started, supervised and stopped; one run folder")
+    _with_config(p)
+    p.add_argument("--px4", metavar="DIR", help="the PX4 SITL build folder (build/px4_sitl_default; "
+                   "default: $PX4_SITL_DIR)")
+    p.add_argument("--script", choices=("takeoff-hold-land", "mission"), default="takeoff-hold-land",
+                   help="what the ground station flies (default takeoff-hold-land)")
+    p.add_argument("--mission", metavar="FILE", help="a TOML mission (waypoints from home) to upload and "
+                   "fly over the MAVLink mission protocol (implies --script mission)")
+    p.add_argument("--hold", type=float, default=10.0, help="seconds of simulated time to hold after the "
+                   "take-off (default 10)")
+    p.add_argument("--params", metavar="FILE", help="PX4 parameters, NAME VALUE a line, set at PX4's start")
+    p.add_argument("--instance", type=int, help="the PX4 instance (default: the first free one of 0-9)")
+    p.add_argument("--out", help="the run folder (default: run.out_dir/NAME-TIMESTAMP)")
+    p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_px4)
 
     p = sub.add_parser("sim", help="run plant and controller offline in one process (no sockets)")
     _with_config(p)

@@ -211,6 +211,10 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
     }
     if verdict is not None:
         out["exit"]["code"], out["exit"]["reason"] = verdict
+    from hil_bridge.analysis.flight import flight_figures
+    flight = flight_figures(run_dir)
+    if flight is not None:  # an autopilot flown by our ground station (hil px4)
+        out["flight"] = flight
     warnings = _security_warnings(run_dir)
     if warnings:
         out["warnings"] = warnings
@@ -277,6 +281,9 @@ def format_summary(s: dict[str, Any]) -> str:
     dropped = {f"{r}.{k}": v for r, c in link.get("frames", {}).items() for k, v in c.items() if v}
     if dropped:
         lines.append("dropped frames: " + ", ".join(f"{k}={v}" for k, v in sorted(dropped.items())))
+    if "flight" in s:
+        from hil_bridge.analysis.flight import format_flight
+        lines.extend(format_flight(s["flight"]))
     lines.extend(f"warning: {w}" for w in s.get("warnings", ()))
     lines.append(f"exit {s['exit']['code']}: {s['exit']['reason']}")
     return "\n".join(lines)

@@ -31,6 +31,9 @@ class LinkSection:
     signing_key_file: str = ""
     """``mavlink`` only: sign the link with MAVLink 2 signing, the secret read from this file
     (64 hex digits; both ends need the same key). Empty: unsigned, as PX4's simulator link is."""
+    autopilot_system_id: int = field(default=1, metadata={"min": 1, "max": 255})
+    """``mavlink`` only: the autopilot's MAVLink system id. The plant reads only this system's
+    messages; our controller sends as it. PX4 SITL instance N is system N + 1 (``hil px4`` sets it)."""
     curve_secret_file: str = ""
     """``zmq`` over tcp://: this node's CURVE secret key file (``NAME.key_secret`` from ``hil keys``,
     mode 0600). Empty: no CURVE (refused on a non-loopback endpoint unless ``insecure``)."""

@@ -54,7 +54,6 @@ from hil_bridge.run.cores import (
 
 EARTH_RADIUS_M = 6_378_137.0
 SIM_COMPONENT = 51
-AUTOPILOT_SYSTEM = 1
 HELLO_INTERVAL_NS = 200_000_000
 """Our controller's heartbeat interval (0.2 s) until a simulator on UDP or serial answers: often
 enough that start-up waits at most that long once its socket is open, far below its timeouts."""
@@ -180,7 +179,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
     def loop(out: Outcome, stop: StopFlag, tlog: Tlog, events: EventLog) -> None:
         conn = open_link(endpoint, "simulator", cfg.link.connect_timeout_s, stop)
         events.emit("connected", peer="autopilot")
-        stream = MavStream(conn, MavlinkCodec(1, SIM_COMPONENT, peer_system_id=AUTOPILOT_SYSTEM,
+        stream = MavStream(conn, MavlinkCodec(1, SIM_COMPONENT, peer_system_id=cfg.link.autopilot_system_id,
                                               signing_key=signing_key(cfg)), tlog, stop, "autopilot")
         x, u = state["x"], model.safe_input()
         codec = stream.codec
@@ -240,7 +239,8 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 core.inbound(k, u)  # free-running without an answer: the last command holds
                 rtt = time.monotonic_ns() - sent if answer is not None else -1
                 timeline = core.timeline(k)
-                rec.write(core.row(k, x, timeline[0][1], lateness, rtt, 0 if answer is not None else 1))
+                # A step sent while free-running is not a miss: no answer was due (PX4 is booting).
+                rec.write(core.row(k, x, timeline[0][1], lateness, rtt, 0))
                 x = core.advance(x, timeline, k)
                 state["x"], state["tick"] = x, k + 1
                 out.ticks = k + 1
@@ -291,7 +291,7 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
 
     def loop(out: Outcome, stop: StopFlag, tlog: Tlog, events: EventLog) -> None:
         link = open_link(endpoint, "autopilot", cfg.link.connect_timeout_s, stop)
-        codec = MavlinkCodec(AUTOPILOT_SYSTEM, 1, peer_system_id=1, signing_key=signing_key(cfg))
+        codec = MavlinkCodec(cfg.link.autopilot_system_id, 1, peer_system_id=1, signing_key=signing_key(cfg))
         stream = MavStream(link, codec, tlog, stop, "simulator")
         stream.send(stream.codec.heartbeat())  # once over TCP, as PX4 does
         # A datagram sent before the simulator's UDP socket or serial port is open is lost, and a

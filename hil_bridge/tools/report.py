@@ -108,6 +108,27 @@ def plot_view(plant: Record, ctrl: Record, n: int, path: Path, window_s: float =
     return save_figure(fig, path)
 
 
+def plot_flight(plant: Record, flight: dict[str, Any], n: int, path: Path) -> Path | None:
+    """Ground truth (x east, y north, z up) through an autopilot's flight, its phases marked."""
+    if not all(c in plant for c in ("x", "y", "z")) or n < 2:
+        return None
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    t = plant["t_s"][:n]
+    for c in ("x", "y", "z"):
+        ax.plot(t, plant[c][:n], lw=1, label=f"{c} [m]")
+    for p in flight.get("phases", []):
+        if p["name"] in ("preflight_pass", "armed", "at_altitude", "hold_end", "land_sent", "landed",
+                         "disarmed", "item_reached", "mission_started"):
+            ax.axvline(p["virtual_s"], color="0.6", lw=0.6, ls=":")
+            ax.text(p["virtual_s"], ax.get_ylim()[1], p["name"], rotation=90, va="top", ha="right",
+                    fontsize=6)
+    ax.set_xlabel("t [s] (simulated)")
+    ax.set_title(f"{flight.get('script', 'flight')}: ground truth")
+    ax.legend(fontsize=8, loc="center left")
+    ax.grid(alpha=0.3)
+    return save_figure(fig, path)
+
+
 def plot_delays(summary: dict[str, Any], path: Path) -> Path | None:
     chains = summary.get("chains", {})
     hists = {d: chains[d]["delay_hist"] for d in ("up", "down") if chains.get(d, {}).get("delay_hist")}
@@ -138,9 +159,11 @@ def resummarize(run: Path) -> dict[str, Any]:
 def report(run: Path) -> Iterator[str]:
     """Yield the summary text, then the path of each plot written into ``run``.
 
-    ``run`` must hold both records and its ``config.toml``; otherwise a ConfigError names the
-    folder and what it lacks, before anything is written."""
-    run_folder(run, needs=RECORDS)
+    ``run`` must hold the plant's record and its ``config.toml``, and the controller's record
+    unless an autopilot was the controller (``flight.json``, from ``hil px4``); otherwise a
+    ConfigError names the folder and what it lacks, before anything is written."""
+    autopilot = (run / "flight.json").is_file()
+    run_folder(run, needs=("plant",) if autopilot else RECORDS)
     if not (run / "config.toml").is_file():
         raise ConfigError(str(run), "(folder)", "expected a run folder holding config.toml (the run's "
                           "resolved configuration, written by hil run and hil sim)")
@@ -148,16 +171,23 @@ def report(run: Path) -> Iterator[str]:
     summary = resummarize(run)
     if "exit" in previous:  # the supervisor's verdict knows more than the node files
         summary["exit"] = previous["exit"]
+        summary["config_hash"] = previous.get("config_hash", summary["config_hash"])
         (run / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     yield format_summary(summary)
-    plant, ctrl = load_record(run / "plant"), load_record(run / "controller")
-    n = min(int(summary["ticks"]), len(plant), len(ctrl))
-    for made in (plot_path(plant, ctrl, n, run / "path3d.png"),
-                 plot_errors(plant, ctrl, n, run / "errors.png"),
-                 plot_commands(plant, n, run / "commands.png"),
-                 plot_timing(plant, n, run / "timing.png"),
-                 plot_view(plant, ctrl, n, run / "view.png"),
-                 plot_delays(summary, run / "delays.png")):
+    plant = load_record(run / "plant")
+    if autopilot:
+        n = min(int(summary["ticks"]), len(plant))
+        figures = [plot_flight(plant, json.loads((run / "flight.json").read_text()), n, run / "flight.png"),
+                   plot_commands(plant, n, run / "commands.png"), plot_timing(plant, n, run / "timing.png")]
+        ctrl = None
+    else:
+        ctrl = load_record(run / "controller")
+        n = min(int(summary["ticks"]), len(plant), len(ctrl))
+        figures = [plot_path(plant, ctrl, n, run / "path3d.png"),
+                   plot_errors(plant, ctrl, n, run / "errors.png"),
+                   plot_commands(plant, n, run / "commands.png"), plot_timing(plant, n, run / "timing.png"),
+                   plot_view(plant, ctrl, n, run / "view.png"), plot_delays(summary, run / "delays.png")]
+    for made in figures:
         if made is not None:
             yield str(made)
     from hil_bridge.analysis.summary import plant_class
