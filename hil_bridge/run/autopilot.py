@@ -69,8 +69,8 @@ class Px4Build:
             doc = json.loads(path.read_text())
         except (OSError, ValueError):
             return None
-        return {p["name"] for group in doc.get("parameters", [doc]) for p in
-                (group.get("parameters", []) if "parameters" in group else [group]) if "name" in p}
+        params = doc.get("parameters", []) if isinstance(doc, dict) else []
+        return {str(p["name"]) for p in params if isinstance(p, dict) and "name" in p}
 
 
 def px4_build(folder: str | None, key: str = "--px4") -> Px4Build:

@@ -265,8 +265,8 @@ class GroundStation:
 
     def arm(self, flight: Flight, timeout_s: float) -> None:
         self.command("arm", mav.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], timeout_s)
+        self.mark(flight, "armed")  # at the accepting COMMAND_ACK (the heartbeat comes at 1 Hz)
         self.wait("armed (HEARTBEAT)", lambda m: self.armed, timeout_s)
-        self.mark(flight, "armed")
 
     def takeoff(self, flight: Flight, timeout_s: float) -> None:
         alt = self.param(self.profile.takeoff_alt_param) if self.profile.takeoff_alt_param else 2.5
