@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 
 from hil_bridge.core.airframes import GeoOrigin, Px4Vehicle, RotorAirframe, RotorMixer, px4_motor_order
+from hil_bridge.core.compiled import kernel
 from hil_bridge.core.constants import GRAVITY_M_S2
 from hil_bridge.core.coordinates import (
     ENU_TO_NED,
@@ -118,6 +119,76 @@ def make_derivatives(p: MultirotorParams) -> Derivatives:
     return f
 
 
+def kernel_coefficients(p: MultirotorParams) -> np.ndarray:
+    """The model's constants as :func:`derivatives_kernel` takes them: (a1..a11, b, k, g, 1/tau_up,
+    1/tau_down, ix, iy, iz, m, x1..x4, y1..y4, s1..s4)."""
+    return np.array([*euler_coefficients(p), p.thrust_coeff_n_s2, p.moment_coeff_m, GRAVITY_M_S2,
+                     1.0 / p.motor_tau_up_s, 1.0 / p.motor_tau_down_s, p.inertia_x_kg_m2, p.inertia_y_kg_m2,
+                     p.inertia_z_kg_m2, p.mass_kg, *p.rotor_x_m, *p.rotor_y_m, *p.rotor_yaw_sign])
+
+
+@kernel
+def derivatives_kernel(x: np.ndarray, w_cmd: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """:func:`make_derivatives`' ``f``, compiled: the same sums in the same order."""
+    a1, a2, a3, a4, a5, a6, a7, a8 = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]
+    a9, a10, a11, b, k, g, up, down = c[8], c[9], c[10], c[11], c[12], c[13], c[14], c[15]
+    ix, iy, iz, m = c[16], c[17], c[18], c[19]
+    phi, th, psi = x[3], x[4], x[5]
+    vx, vy, vz, dphi, dth, dpsi = x[6], x[7], x[8], x[9], x[10], x[11]
+    total = 0.0
+    tau_x = 0.0
+    tau_y = 0.0
+    tau_z = 0.0
+    wr = 0.0
+    for i in range(4):
+        wi = x[12 + i]
+        fi = b * wi * wi
+        total += fi
+        tau_x += c[24 + i] * fi
+        tau_y += c[20 + i] * fi
+        tau_z += c[28 + i] * fi
+        wr += c[28 + i] * wi
+    thrust = total / m
+    tau_y, tau_z, wr = -tau_y, k * tau_z, -wr
+    cphi, sphi, cth, sth = math.cos(phi), math.sin(phi), math.cos(th), math.sin(th)
+    cpsi, spsi = math.cos(psi), math.sin(psi)
+    out = np.empty(16)
+    out[0], out[1], out[2], out[3], out[4], out[5] = vx, vy, vz, dphi, dth, dpsi
+    out[6] = a9 * vx + (cphi * sth * cpsi + sphi * spsi) * thrust
+    out[7] = a10 * vy + (cphi * sth * spsi - sphi * cpsi) * thrust
+    out[8] = a11 * vz + cphi * cth * thrust - g
+    out[9] = a1 * dth * dpsi + a2 * dphi * dphi + a3 * wr * dth + tau_x / ix
+    out[10] = a4 * dphi * dpsi + a5 * dth * dth + a6 * wr * dphi + tau_y / iy
+    out[11] = a7 * dphi * dth + a8 * dpsi * dpsi + tau_z / iz
+    for i in range(4):
+        d = w_cmd[i] - x[12 + i]
+        out[12 + i] = d * (up if w_cmd[i] > x[12 + i] else down)
+    return out
+
+
+@kernel
+def advance_kernel(x: np.ndarray, w_cmd: np.ndarray, c: np.ndarray, h: float, n: int, rk4: bool,
+                   ground: bool) -> np.ndarray:
+    """``n`` steps ``h`` (RK4, or Euler), with the ground contact of :meth:`MultirotorPlant.advance`
+    after each."""
+    for _ in range(n):
+        k1 = derivatives_kernel(x, w_cmd, c)
+        if rk4:
+            half = 0.5 * h
+            k2 = derivatives_kernel(x + half * k1, w_cmd, c)
+            k3 = derivatives_kernel(x + half * k2, w_cmd, c)
+            k4 = derivatives_kernel(x + h * k3, w_cmd, c)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        else:
+            x = x + h * k1
+        if ground and x[2] <= 0.0 and x[8] <= 0.0:
+            psi = x[5]
+            for i in range(2, 12):
+                x[i] = 0.0
+            x[5] = psi  # resting, yaw kept
+    return x
+
+
 @dataclass(frozen=True)
 class MultirotorInitial(QuadrotorInitial):
     rotors_at_hover: bool = False
@@ -151,8 +222,9 @@ class MultirotorPlant:
         self.initial: MultirotorInitial = parts["initial"]
         self.px4: Px4Spec = parts["px4"]
         self.dt_s, self.substeps, self.h = dt_s, substeps, dt_s / substeps
-        self._f = make_derivatives(self.params)
-        self._step = INTEGRATORS[self.params.integrator]
+        self._c = kernel_coefficients(self.params)
+        # Load the compiled kernels now, not in the first tick (hil_bridge.core.compiled: warm-up).
+        self.advance(self.initial_state(), self.safe_input(), 0)
         self._rng = rng
         self._sensors: Px4Sensors | None = None  # built on first use: the field model takes a moment
         self._motor_order: list[int] | None = None
@@ -195,7 +267,8 @@ class MultirotorPlant:
         """HIL_SENSOR, HIL_GPS and ground-truth quantities for state ``x`` under input ``u``."""
         if self._sensors is None:
             self._sensors = Px4Sensors(self.px4.home, self.px4.noise, 1.0 / self.dt_s, self._rng)
-        accel_enu = self._f(0.0, x, self.rotor_commands(u))[6:9]
+        accel_enu = derivatives_kernel(np.asarray(x, float), np.asarray(self.rotor_commands(u), float),
+                                       self._c)[6:9].tolist()
         if self.params.ground_contact and x[2] <= 0.0 and accel_enu[2] < 0.0:
             accel_enu = [0.0, 0.0, 0.0]  # resting on the ground
         r_ned_frd = ENU_TO_NED @ rotation_zyx(x[3], x[4], x[5]) @ FLU_TO_FRD
@@ -225,15 +298,12 @@ class MultirotorPlant:
 
     def advance(self, x: Sequence[float], u: Sequence[float], tick: int, first: int = 0,
                 count: int | None = None) -> list[float]:
-        w_cmd = self.rotor_commands(u)
-        f, step, h = self._f, self._step, self.h
-        base = tick * self.substeps
-        xs = list(x)
-        for j in range(first, first + (self.substeps - first if count is None else count)):
-            xs = step(f, (base + j) * h, xs, w_cmd, h)
-            if self.params.ground_contact and xs[2] <= 0.0 and xs[8] <= 0.0:
-                xs[2:12] = [0.0, 0.0, 0.0, xs[5], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # resting, yaw kept
-        return xs
+        """The compiled sub-steps (:func:`advance_kernel`): the model has no explicit time."""
+        n = self.substeps - first if count is None else count
+        out: list[float] = advance_kernel(np.asarray(x, float), np.asarray(self.rotor_commands(u), float),
+                                          self._c, self.h, n, self.params.integrator == "rk4",
+                                          self.params.ground_contact).tolist()
+        return out
 
     def measure(self, x: Sequence[float], tick: int) -> list[float]:
         return list(x[:12])

@@ -137,7 +137,7 @@ def test_free_run_steps_are_not_missed_ticks_and_report_needs_no_controller(tmp_
         wait_for(lambda: _connectable(port), 30, "the plant to listen")
         thread = threading.Thread(target=_late_autopilot, args=(port, 40, answered), daemon=True)
         thread.start()
-        out, err = plant.communicate(timeout=120)
+        _, err = plant.communicate(timeout=120)
         thread.join(10)
     finally:
         if plant.poll() is None:
@@ -211,7 +211,8 @@ def test_px4_takes_off_holds_and_lands(tmp_path: Path) -> None:
     assert f["hold"]["seconds"] >= 5.0 and f["hold"]["max_horizontal_drift_m"] < 0.3
     assert f["landing"]["offset_from_takeoff_m"] < 0.5 and f["landing"]["touchdown_speed_m_s"] < 1.5
     assert s["link"]["missed"] == 0
-    for name in ("plant.json", "plant.tlog", "gcs.tlog", "px4.log", "flight.json", "config.toml", "flight.png"):
+    for name in ("plant.json", "plant.tlog", "gcs.tlog", "px4.log", "flight.json", "config.toml",
+                 "flight.png"):
         assert (run / name).exists(), name
     assert list((run / "px4" / "log").rglob("*.ulg"))  # PX4's own log, in its scratch folder
     z = load_record(run / "plant")["z"]

@@ -436,6 +436,11 @@ def main(quick: bool = False, only: str | None = None) -> int:
               "round trips/s)")
 
     startup_rows(3 if quick else 7)
+
+    from hil_bridge.tools.px4_bench import px4_rows
+    print("\n8. PX4 SITL in lockstep against our plant, against a minimal simulator (no physics), same run")
+    for line in px4_rows(os.environ.get("PX4_SITL_DIR"), quick):
+        print(line)
     return 0
 
 

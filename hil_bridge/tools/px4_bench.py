@@ -1,0 +1,184 @@
+"""``hil bench``'s PX4 row: PX4 SITL's lockstep speed against our plant, against a minimal
+simulator of the same messages with no physics, in the same run.
+
+Both serve one fresh PX4 instance each (stock parameters, ``none_iris``, left disarmed on the
+ground: no ground station), over the same TCP link, codec and tlog. The plant computes its
+dynamics, sensors and record each step; the minimal simulator sends one sample taken at rest,
+with table noise (PX4 refuses a sensor that repeats), and nothing else. The lockstep real-time
+factor of each is simulated time over wall time from the first answer (the ``lockstep``
+event) to the end, so PX4's boot is not in it.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil_bridge import config
+from hil_bridge.core.constants import NS_PER_S
+from hil_bridge.core.protocols import Px4Plant, hook
+from hil_bridge.core.records import load_record, read_events
+from hil_bridge.link.base import PeerLost
+from hil_bridge.link.mavlink_codec import MavlinkCodec
+from hil_bridge.link.mavlink_transport import open_link
+from hil_bridge.run.autopilot import Px4Build, Px4Ports, Px4Process, reserve_instance
+from hil_bridge.run.cores import PlantCore, StopFlag
+from hil_bridge.run.px4 import SIM_COMPONENT, MavStream, Tlog
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "px4-sitl.toml"
+
+
+def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeout_s: float,
+                      tlog: Path) -> dict[str, float]:
+    """Serve PX4's simulator interface with no physics for ``sim_s`` seconds of lockstep after
+    PX4's first answer; the lockstep real-time factor and the step it began at."""
+    cfg = config.load(CONFIG)
+    model = PlantCore(cfg).model
+    px4 = hook(model, Px4Plant)
+    assert px4 is not None
+    s = px4.px4_sample(model.initial_state(), model.safe_input())
+    sensor, rate = s["sensor"], cfg.run.control_rate_hz
+    noise = np.random.default_rng(0).normal(0.0, 1e-3, (1024, 6)).tolist()
+    stop = StopFlag()
+    link = open_link(endpoint, "simulator", connect_timeout_s, stop)
+    codec = MavlinkCodec(1, SIM_COMPONENT, peer_system_id=system_id)
+    log = Tlog(tlog)
+    stream = MavStream(link, codec, log, stop, "autopilot")
+    start_ns = time.monotonic_ns()
+    lockstep: int | None = None
+    t_lock = 0.0
+    try:
+        k = 0
+        while lockstep is None or k < lockstep + int(sim_s * rate):
+            t_usec = k * 1_000_000 // rate
+            n = noise[k % 1024]
+            accel = [a + e for a, e in zip(sensor["accel_frd"], n[:3])]
+            gyro = [g + e for g, e in zip(sensor["gyro_frd"], n[3:])]
+            msgs = [codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["truth"],
+                                               s["accel_frd_mg"])]
+            if k % 25 == 0:
+                msgs.append(codec.hil_gps(t_usec, s["gps"]))
+            msgs.append(codec.hil_sensor(t_usec, accel, gyro, sensor["mag_frd_gauss"],
+                                         sensor["abs_pressure_hpa"], sensor["pressure_alt_m"],
+                                         sensor["temperature_c"]))
+            stream.send(*msgs)
+            deadline = (time.monotonic_ns() + 5 * NS_PER_S if lockstep is not None
+                        else start_ns + (k + 1) * NS_PER_S // rate)
+            while True:
+                m = stream.next(deadline)
+                if m is None:
+                    if lockstep is not None:
+                        raise PeerLost(f"no answer to step {k}")
+                    break
+                if m.get_type() == "HIL_ACTUATOR_CONTROLS" and m.time_usec == t_usec:
+                    if lockstep is None:
+                        lockstep, t_lock = k, time.perf_counter()
+                    break
+            k += 1
+            if lockstep is None and k > connect_timeout_s * rate:
+                raise PeerLost("PX4 never answered")
+        wall = time.perf_counter() - t_lock
+    finally:
+        link.close()
+        log.close()
+    return {"lockstep_tick": float(lockstep), "realtime_factor": sim_s / wall}
+
+
+def _plant_factor(run: Path, rate: int) -> dict[str, float]:
+    ev = read_events(run)
+    lock = next(e for e in ev if e.get("event") == "lockstep")
+    end = next(e for e in ev if e.get("event") == "exit" and e.get("source") == "plant")
+    ticks = int(json.loads((run / "plant.node.json").read_text())["ticks"])
+    sim_s = (ticks - lock["tick"]) / rate
+    wall = end["wall_time"] - lock["wall_time"]
+    rtt = load_record(run / "plant")["rtt_ns"][int(lock["tick"]):]
+    return {"lockstep_tick": float(lock["tick"]), "lockstep_s": sim_s, "realtime_factor": sim_s / wall,
+            "waiting_share": float(rtt[rtt > 0].sum()) / 1e9 / wall}
+
+
+def px4_factors(build: Px4Build, sim_s: float, rounds: int = 1) -> dict[str, dict[str, float]]:
+    """The lockstep real-time factor of PX4 against our plant, then against the minimal simulator,
+    ``rounds`` times in turn; the best of each (the machine is shared: the best run is the one
+    least slowed by others), with the plant's share of its step (from its round trips)."""
+    best: dict[str, dict[str, float]] = {}
+    for _ in range(rounds):
+        for which, figures in _one_round(build, sim_s).items():
+            if which not in best or figures["realtime_factor"] > best[which]["realtime_factor"]:
+                best[which] = figures
+    return best
+
+
+def _one_round(build: Px4Build, sim_s: float) -> dict[str, dict[str, float]]:
+    cfg = config.load(CONFIG)
+    out: dict[str, dict[str, float]] = {}
+    with tempfile.TemporaryDirectory(prefix="hil-px4-bench-") as tmp:
+        for which in ("plant", "minimal"):
+            reservation = reserve_instance(None)
+            ports = Px4Ports(reservation.instance)
+            endpoint = f"tcp:127.0.0.1:{ports.simulator_tcp}"
+            run = Path(tmp) / which
+            run.mkdir()
+            node: subprocess.Popen[bytes] | None = None
+            px4: Px4Process | None = None
+            try:
+                if which == "plant":
+                    boot_s = 5.0  # PX4 answers after its boot: a few seconds of free-run
+                    node = subprocess.Popen(
+                        [sys.executable, "-m", "hil_bridge.cli", "plant", str(CONFIG), "--out", str(run),
+                         "--endpoint", endpoint, "--quiet", "--set", f"run.duration_s={sim_s + boot_s}",
+                         "--set", f"link.autopilot_system_id={ports.system_id}"],
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                    px4 = Px4Process(build, ports, run / "px4", run / "px4.log")
+                    node.wait(timeout=600)
+                    figures = _plant_factor(run, cfg.run.control_rate_hz)
+                else:
+                    px4 = Px4Process(build, ports, run / "px4", run / "px4.log")
+                    span = out["plant"]["lockstep_s"]  # the same simulated span as the plant's
+                    figures = minimal_simulator(endpoint, ports.system_id, span, cfg.link.connect_timeout_s,
+                                                run / "minimal.tlog")
+                    figures["lockstep_s"] = span
+                out[which] = figures
+            finally:
+                if node is not None and node.poll() is None:
+                    node.kill()
+                    node.wait()
+                if px4 is not None:
+                    px4.stop()
+                reservation.release()
+    return out
+
+
+def px4_rows(build_dir: str | None, quick: bool) -> list[str]:
+    """The bench's PX4 lines (a line saying why not, without a build)."""
+    if not build_dir:
+        return ["   (skipped: PX4_SITL_DIR is not set; see the README's 'Connecting PX4')"]
+    from hil_bridge.run.autopilot import px4_build
+    sim_s = 10.0 if quick else 30.0
+    f = px4_factors(px4_build(build_dir), sim_s, 1 if quick else 3)
+    plant, minimal = f["plant"], f["minimal"]
+    ratio = plant["realtime_factor"] / minimal["realtime_factor"]
+    verdict = "met" if ratio >= 0.8 else "NOT met"
+    return [f"   best of {1 if quick else 3} runs of {plant['lockstep_s']:.1f} s of lockstep each (from "
+            "PX4's first answer), PX4 disarmed on the ground (stock none_iris)",
+            f"   against our plant:          {plant['realtime_factor']:6.2f}x real time",
+            f"   against a minimal simulator: {minimal['realtime_factor']:6.2f}x real time (same messages, "
+            "no physics)",
+            f"   ratio {ratio:.2f} (goal >= 0.8: {verdict}); against the plant, {plant['waiting_share']:.0%} "
+            "of the wall time was spent waiting for PX4's answer, the rest in the plant's step"]
+
+
+def main(argv: list[str]) -> Any:
+    import os
+    for line in px4_rows(os.environ.get("PX4_SITL_DIR"), "--quick" in argv):
+        print(line)
+
+
+if __name__ == "__main__":
+    main(sys.argv)
