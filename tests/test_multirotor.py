@@ -108,6 +108,27 @@ def test_px4_motor_order_maps_each_px4_motor_onto_the_rotor_at_its_place() -> No
     assert [perm[j] for j in order] == [0, 1, 2, 3]
     with pytest.raises(ValueError, match="PX4 motor 1"):
         order_of(dataclasses.replace(p, rotor_yaw_sign=(1.0, -1.0, 1.0, 1.0)))
+    a = 0.25 / math.sqrt(2.0)  # the thesis's 0.25 m arms, in PX4's order: matched by quadrant
+    thesis = dataclasses.replace(p, rotor_x_m=(a, -a, a, -a), rotor_y_m=(-a, a, a, -a))
+    assert order_of(thesis) == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="PX4 motor 1"):  # a "+" layout has no quadrants
+        order_of(dataclasses.replace(p, rotor_x_m=(0.25, -0.25, 0.0, 0.0), rotor_y_m=(0.0, 0.0, 0.25, -0.25)))
+
+
+def test_the_compiled_sub_steps_equal_the_python_model_bit_for_bit() -> None:
+    """advance (numba) against make_derivatives + rk4_step: the same sums, the same order."""
+    from plant_node.integrators import rk4_step
+    from plant_node.multirotor import make_derivatives
+    p = MultirotorParams(ground_contact=False)
+    iris = plant(MultirotorPlant, p, MultirotorInitial())
+    x = [0.1, 0.2, 1.0, 0.05, -0.03, 0.4, 0.3, -0.2, 0.1, 0.02, 0.01, -0.03, 500.0, 520.0, 510.0, 505.0]
+    u = [0.8, 0.82, 0.79, 0.81]
+    f, w = make_derivatives(p), iris.rotor_commands(u)  # type: ignore[attr-defined]
+    ref = list(x)
+    for k in range(200):
+        ref = rk4_step(f, 0.0, ref, w, 0.001)
+        x = iris.advance(x, u, k)  # type: ignore[attr-defined]
+    assert x == ref
 
 
 def test_a_px4_roll_command_rolls_the_iris_right() -> None:

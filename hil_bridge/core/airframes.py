@@ -22,15 +22,17 @@ PX4_QUAD_X_IRIS: tuple[tuple[float, float, float], ...] = (
 
 def px4_motor_order(rotor_x_m: Sequence[float], rotor_y_m: Sequence[float], rotor_yaw_sign: Sequence[float],
                     px4: Sequence[tuple[float, float, float]] = PX4_QUAD_X_IRIS) -> list[int]:
-    """For each PX4 motor (controls index), the index of our rotor at the same place turning the
-    same way. Rotors are in body FLU with yaw sign +1 for a clockwise rotor (its drag torque is
-    positive about z up). Raises ValueError if a PX4 motor has no single counterpart."""
+    """For each PX4 motor (controls index), the index of our rotor in the same quadrant (front or
+    back, left or right) turning the same way: PX4's motor order is its quadrotor-x layout's,
+    whatever the arm lengths (its CA_ROTOR*_PX/PY parameters give those). Rotors are in body FLU
+    with yaw sign +1 for a clockwise rotor (its drag torque is positive about z up). Raises
+    ValueError if a PX4 motor has no single counterpart (a rotor on an axis has no quadrant)."""
     order = []
     for i, (x_frd, y_frd, km) in enumerate(px4):
         x, y, _ = frd_to_flu((x_frd, y_frd, 0.0))
         sign = -1.0 if km > 0 else 1.0
-        match = [j for j in range(len(rotor_x_m)) if math.isclose(rotor_x_m[j], x, abs_tol=1e-6)
-                 and math.isclose(rotor_y_m[j], y, abs_tol=1e-6) and rotor_yaw_sign[j] == sign]
+        match = [j for j in range(len(rotor_x_m)) if rotor_x_m[j] * x > 0 and rotor_y_m[j] * y > 0
+                 and rotor_yaw_sign[j] == sign]
         if len(match) != 1:
             raise ValueError(f"PX4 motor {i + 1} at FRD ({x_frd}, {y_frd}) has no single counterpart in "
                              "plant.params.rotor_x_m / rotor_y_m / rotor_yaw_sign")

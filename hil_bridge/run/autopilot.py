@@ -347,7 +347,7 @@ def fly(run_dir: Path, config_path: Path, build: Px4Build, reservation: Reservat
                 # PX4 speaks once it is in lockstep: after the plant's wait for its connection and
                 # the free-run before its first answer, each up to the connect timeout.
                 result.append(run_script(station, script, hold_s, 2 * connect_timeout_s + 5.0,
-                                         waypoints, acceptance_m))
+                                         waypoints, acceptance_m, {k: float(v) for k, v in params.items()}))
             thread = threading.Thread(target=script_thread, name="gcs", daemon=True)
             thread.start()
             while thread.is_alive():

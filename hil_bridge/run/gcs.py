@@ -12,8 +12,9 @@ Every message both ways goes into a tlog (pymavlink's format).
 from __future__ import annotations
 
 import math
+import struct
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,8 @@ PREARM_BIT = mav.MAV_SYS_STATUS_PREARM_CHECK
 ARMED_BIT = mav.MAV_MODE_FLAG_SAFETY_ARMED
 ON_GROUND = mav.MAV_LANDED_STATE_ON_GROUND
 SCRIPTS = ("takeoff-hold-land", "mission")
+INT_PARAM_TYPES = (mav.MAV_PARAM_TYPE_INT8, mav.MAV_PARAM_TYPE_INT16, mav.MAV_PARAM_TYPE_INT32,
+                   mav.MAV_PARAM_TYPE_UINT8, mav.MAV_PARAM_TYPE_UINT16, mav.MAV_PARAM_TYPE_UINT32)
 
 
 class FlightError(Exception):
@@ -49,6 +52,8 @@ class Profile:
     """PX4 reads MAV_CMD_NAV_TAKEOFF's altitude above mean sea level; ArduCopter above home."""
     takeoff_alt_param: str | None = "MIS_TAKEOFF_ALT"
     """The autopilot's parameter holding its default take-off altitude above home (m)."""
+    params_bytewise: bool = True
+    """PX4 sends an integer parameter's bits in PARAM_VALUE's float; ArduPilot casts it."""
 
 
 PX4 = Profile()
@@ -88,6 +93,8 @@ class Flight:
     completed: bool = False
     reason: str = ""
     statustext: list[str] = field(default_factory=list)
+    params: dict[str, float] = field(default_factory=dict)
+    """The parameters checked, as read back from the autopilot."""
 
     def phase(self, name: str) -> Phase | None:
         return next((p for p in self.phases if p.name == name), None)
@@ -97,7 +104,7 @@ class Flight:
                 "home": list(self.home) if self.home else None, "takeoff_alt_m": self.takeoff_alt_m,
                 "hold_s": self.hold_s,
                 "waypoints": [[w.north_m, w.east_m, w.up_m] for w in self.waypoints],
-                "reached": self.reached,
+                "reached": self.reached, "params": self.params,
                 "phases": [{"name": p.name, "virtual_s": p.virtual_s, "wall_s": p.wall_s, **p.detail}
                            for p in self.phases],
                 "statustext": self.statustext[-50:]}
@@ -250,7 +257,20 @@ class GroundStation:
         m = self.wait(f"parameter {name}", got, timeout_s, every_s=1.0,
                       action=lambda: self.conn.mav.param_request_read_send(
                           self.target, mav.MAV_COMP_ID_AUTOPILOT1, name.encode(), -1))
+        if self.profile.params_bytewise and m.param_type in INT_PARAM_TYPES:
+            return float(struct.unpack("<i", struct.pack("<f", m.param_value))[0])
         return float(m.param_value)
+
+    def check_params(self, flight: Flight, wanted: Mapping[str, float]) -> None:
+        """Read back each of ``wanted``: FlightError if the autopilot holds another value (to
+        float32's precision), so a parameter file that did not take is not flown unnoticed."""
+        for name, value in wanted.items():
+            got = self.param(name)
+            flight.params[name] = got
+            if abs(got - value) > 1e-6 * max(1.0, abs(value)):
+                raise FlightError(f"parameter {name}: the autopilot holds {got:g}, not {value:g}")
+        if wanted:
+            self.mark(flight, "params_checked", count=len(wanted))
 
     # -- the flight's steps ---------------------------------------------------------------------
 
@@ -372,12 +392,14 @@ class GroundStation:
 
 
 def run_script(gcs: GroundStation, script: str, hold_s: float, timeout_s: float,
-               waypoints: Sequence[Waypoint] = (), acceptance_m: float = 0.5) -> Flight:
-    """Fly ``script`` (one of :data:`SCRIPTS`); the returned Flight says how far it got and why
-    it stopped (it never raises FlightError)."""
+               waypoints: Sequence[Waypoint] = (), acceptance_m: float = 0.5,
+               params: Mapping[str, float] = {}) -> Flight:
+    """Fly ``script`` (one of :data:`SCRIPTS`), after checking ``params`` are the autopilot's;
+    the returned Flight says how far it got and why it stopped (it never raises FlightError)."""
     flight = Flight(script)
     try:
         gcs.preflight(flight, timeout_s)
+        gcs.check_params(flight, params)
         if script == "mission":
             gcs.upload_mission(flight, waypoints, acceptance_m, timeout_s)
             gcs.fly_mission(flight, timeout_s * 4)
