@@ -36,7 +36,7 @@ CONFIG = Path(__file__).resolve().parents[2] / "configs" / "px4-sitl.toml"
 
 
 def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeout_s: float,
-                      tlog: Path) -> dict[str, float]:
+                      tlog: Path, px4_pid: int) -> dict[str, float]:
     """Serve PX4's simulator interface with no physics for ``sim_s`` seconds of lockstep after
     PX4's first answer; the lockstep real-time factor and the step it began at."""
     cfg = config.load(CONFIG)
@@ -53,7 +53,7 @@ def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeo
     stream = MavStream(link, codec, log, stop, "autopilot")
     start_ns = time.monotonic_ns()
     lockstep: int | None = None
-    t_lock = 0.0
+    t_lock = cpu0 = 0.0
     try:
         k = 0
         while lockstep is None or k < lockstep + int(sim_s * rate):
@@ -79,16 +79,18 @@ def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeo
                     break
                 if m.get_type() == "HIL_ACTUATOR_CONTROLS" and m.time_usec == t_usec:
                     if lockstep is None:
-                        lockstep, t_lock = k, time.perf_counter()
+                        lockstep, t_lock, cpu0 = k, time.perf_counter(), _cpu_s(px4_pid)
                     break
             k += 1
             if lockstep is None and k > connect_timeout_s * rate:
                 raise PeerLost("PX4 never answered")
         wall = time.perf_counter() - t_lock
+        cpu = _cpu_s(px4_pid) - cpu0
     finally:
         link.close()
         log.close()
-    return {"lockstep_tick": float(lockstep), "realtime_factor": sim_s / wall}
+    return {"lockstep_tick": float(lockstep), "realtime_factor": sim_s / wall,
+            "px4_cpu_us_per_step": cpu / (sim_s * rate) * 1e6}
 
 
 def _plant_factor(run: Path, rate: int) -> dict[str, float]:
@@ -101,6 +103,23 @@ def _plant_factor(run: Path, rate: int) -> dict[str, float]:
     rtt = load_record(run / "plant")["rtt_ns"][int(lock["tick"]):]
     return {"lockstep_tick": float(lock["tick"]), "lockstep_s": sim_s, "realtime_factor": sim_s / wall,
             "waiting_share": float(rtt[rtt > 0].sum()) / 1e9 / wall}
+
+
+def _cpu_s(pid: int) -> float:
+    """User and system CPU time of process ``pid`` so far, all its threads (s)."""
+    import os
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _px4_cpu_in_lockstep(node: subprocess.Popen[bytes], pid: int, run: Path) -> float:
+    """PX4's CPU time (s) from the plant's ``lockstep`` event to the plant's exit (polled)."""
+    start: float | None = None
+    while node.poll() is None:
+        if start is None and any(e.get("event") == "lockstep" for e in read_events(run)):
+            start = _cpu_s(pid)
+        time.sleep(0.01)
+    return _cpu_s(pid) - (start if start is not None else 0.0)
 
 
 def px4_factors(build: Px4Build, sim_s: float, rounds: int = 1) -> dict[str, dict[str, float]]:
@@ -136,13 +155,15 @@ def _one_round(build: Px4Build, sim_s: float) -> dict[str, dict[str, float]]:
                          "--set", f"link.autopilot_system_id={ports.system_id}"],
                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                     px4 = Px4Process(build, ports, run / "px4", run / "px4.log")
-                    node.wait(timeout=600)
+                    cpu = _px4_cpu_in_lockstep(node, px4.pid, run)
                     figures = _plant_factor(run, cfg.run.control_rate_hz)
+                    steps = figures["lockstep_s"] * cfg.run.control_rate_hz
+                    figures["px4_cpu_us_per_step"] = cpu / steps * 1e6
                 else:
                     px4 = Px4Process(build, ports, run / "px4", run / "px4.log")
                     span = out["plant"]["lockstep_s"]  # the same simulated span as the plant's
                     figures = minimal_simulator(endpoint, ports.system_id, span, cfg.link.connect_timeout_s,
-                                                run / "minimal.tlog")
+                                                run / "minimal.tlog", px4.pid)
                     figures["lockstep_s"] = span
                 out[which] = figures
             finally:
@@ -171,7 +192,9 @@ def px4_rows(build_dir: str | None, quick: bool) -> list[str]:
             f"   against a minimal simulator: {minimal['realtime_factor']:6.2f}x real time (same messages, "
             "no physics)",
             f"   ratio {ratio:.2f} (goal >= 0.8: {verdict}); against the plant, {plant['waiting_share']:.0%} "
-            "of the wall time was spent waiting for PX4's answer, the rest in the plant's step"]
+            "of the wall time was spent waiting for PX4's answer, the rest in the plant's step",
+            f"   PX4's CPU time per lockstep step: {plant['px4_cpu_us_per_step']:.0f} us against the "
+            f"plant, {minimal['px4_cpu_us_per_step']:.0f} us against the minimal simulator"]
 
 
 def main(argv: list[str]) -> Any:
