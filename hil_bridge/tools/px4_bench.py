@@ -33,12 +33,15 @@ from hil_bridge.run.cores import PlantCore, StopFlag
 from hil_bridge.run.px4 import SIM_COMPONENT, MavStream, Tlog
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "px4-sitl.toml"
+BUSY_US = 200.0
+"""The minimal simulator's third run spins this long per step: about our plant's own step."""
 
 
 def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeout_s: float,
-                      tlog: Path, px4_pid: int) -> dict[str, float]:
+                      tlog: Path, px4_pid: int, busy_us: float = 0.0) -> dict[str, float]:
     """Serve PX4's simulator interface with no physics for ``sim_s`` seconds of lockstep after
-    PX4's first answer; the lockstep real-time factor and the step it began at."""
+    PX4's first answer; the lockstep real-time factor and the step it began at. ``busy_us``:
+    spin that long before each lockstep step's send, as a plant's step would compute."""
     cfg = config.load(CONFIG)
     model = PlantCore(cfg).model
     px4 = hook(model, Px4Plant)
@@ -68,6 +71,10 @@ def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeo
             msgs.append(codec.hil_sensor(t_usec, accel, gyro, sensor["mag_frd_gauss"],
                                          sensor["abs_pressure_hpa"], sensor["pressure_alt_m"],
                                          sensor["temperature_c"]))
+            if lockstep is not None and busy_us > 0:
+                spin = time.perf_counter() + busy_us * 1e-6
+                while time.perf_counter() < spin:
+                    pass
             stream.send(*msgs)
             deadline = (time.monotonic_ns() + 5 * NS_PER_S if lockstep is not None
                         else start_ns + (k + 1) * NS_PER_S // rate)
@@ -138,7 +145,7 @@ def _one_round(build: Px4Build, sim_s: float) -> dict[str, dict[str, float]]:
     cfg = config.load(CONFIG)
     out: dict[str, dict[str, float]] = {}
     with tempfile.TemporaryDirectory(prefix="hil-px4-bench-") as tmp:
-        for which in ("plant", "minimal"):
+        for which in ("plant", "minimal", "minimal_busy"):
             reservation = reserve_instance(None)
             ports = Px4Ports(reservation.instance)
             endpoint = f"tcp:127.0.0.1:{ports.simulator_tcp}"
@@ -163,7 +170,8 @@ def _one_round(build: Px4Build, sim_s: float) -> dict[str, dict[str, float]]:
                     px4 = Px4Process(build, ports, run / "px4", run / "px4.log")
                     span = out["plant"]["lockstep_s"]  # the same simulated span as the plant's
                     figures = minimal_simulator(endpoint, ports.system_id, span, cfg.link.connect_timeout_s,
-                                                run / "minimal.tlog", px4.pid)
+                                                run / "minimal.tlog", px4.pid,
+                                                BUSY_US if which == "minimal_busy" else 0.0)
                     figures["lockstep_s"] = span
                 out[which] = figures
             finally:
@@ -183,7 +191,7 @@ def px4_rows(build_dir: str | None, quick: bool) -> list[str]:
     from hil_bridge.run.autopilot import px4_build
     sim_s = 10.0 if quick else 30.0
     f = px4_factors(px4_build(build_dir), sim_s, 1 if quick else 3)
-    plant, minimal = f["plant"], f["minimal"]
+    plant, minimal, busy = f["plant"], f["minimal"], f["minimal_busy"]
     ratio = plant["realtime_factor"] / minimal["realtime_factor"]
     verdict = "met" if ratio >= 0.8 else "NOT met"
     return [f"   best of {1 if quick else 3} runs of {plant['lockstep_s']:.1f} s of lockstep each (from "
@@ -194,7 +202,9 @@ def px4_rows(build_dir: str | None, quick: bool) -> list[str]:
             f"   ratio {ratio:.2f} (goal >= 0.8: {verdict}); against the plant, {plant['waiting_share']:.0%} "
             "of the wall time was spent waiting for PX4's answer, the rest in the plant's step",
             f"   PX4's CPU time per lockstep step: {plant['px4_cpu_us_per_step']:.0f} us against the "
-            f"plant, {minimal['px4_cpu_us_per_step']:.0f} us against the minimal simulator"]
+            f"plant, {minimal['px4_cpu_us_per_step']:.0f} us against the minimal simulator",
+            f"   the minimal simulator spinning {BUSY_US:g} us before each step (about the plant's own "
+            f"step): {busy['realtime_factor']:.2f}x real time"]
 
 
 def main(argv: list[str]) -> Any:
