@@ -20,10 +20,29 @@ from typing import Any
 
 from hil_bridge.board.chains import BoardProfile, CommandSpec, MeasureSpec, load_profile
 from hil_bridge.board.converters import ConverterSpec, PwmSpec
+from hil_bridge.board.faults import (
+    HIL_SENSORS,
+    Fault,
+    GpsJump,
+    MotorFault,
+    SensorFault,
+    check_sizes,
+    parse_faults,
+)
 from hil_bridge.core import protocols, registry
 from hil_bridge.core.constants import MODES
 from hil_bridge.core.errors import ConfigError
-from hil_bridge.core.protocols import ChecksConfig, ControlLaw, PlantModel, Px4Law, Px4Plant, hook, law_extras
+from hil_bridge.core.protocols import (
+    ChecksConfig,
+    ControlLaw,
+    MotorFaults,
+    PlantModel,
+    Px4Law,
+    Px4Plant,
+    SensorFaults,
+    hook,
+    law_extras,
+)
 from hil_bridge.core.records import controller_layout, plant_layout
 from hil_bridge.core.tables import build, build_parts, coerce, plain
 from hil_bridge.link.endpoints import endpoint_problem
@@ -181,6 +200,8 @@ class Config:
     tune: TuneSection
     resolved: Mapping[str, Any]
     """The whole configuration with every default filled in, as plain TOML-able values."""
+    faults: tuple[Fault, ...] = ()
+    """``[[faults]]``, each with its window in ticks (:mod:`hil_bridge.board.faults`)."""
 
     @property
     def substeps(self) -> int:
@@ -193,8 +214,8 @@ class Config:
     @property
     def resolved_shared(self) -> dict[str, Any]:
         """The resolved configuration less the keys local to one machine (:data:`LOCAL_KEYS`)."""
-        return {s: {k: v for k, v in t.items() if f"{s}.{k}" not in LOCAL_KEYS}
-                for s, t in self.resolved.items()}
+        return {s: {k: v for k, v in t.items() if f"{s}.{k}" not in LOCAL_KEYS} if isinstance(t, Mapping) else t
+                for s, t in self.resolved.items()}  # (``faults`` is a list of tables)
 
     @property
     def hash(self) -> str:
@@ -211,7 +232,7 @@ def _section(raw: Mapping[str, Any], name: str, src: str) -> dict[str, Any]:
 
 def from_dict(raw: Mapping[str, Any], src: str) -> Config:
     """A checked :class:`Config` from a parsed TOML document."""
-    sections = ("run", "link", "plant", "controller", "board", "measure", "command", "tune")
+    sections = ("run", "link", "plant", "controller", "board", "measure", "command", "tune", "faults")
     for key in raw:
         if key not in sections:
             raise ConfigError(src, key, f"unknown section (expected one of {', '.join(sections)})")
@@ -319,8 +340,37 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         _check_tune_axes(tune, plant_cls, law_cls, src)
     if tune.variables:
         resolved["tune"] = {**plain(tune), "variables": {k: list(v) for k, v in tune.variables.items()}}
+    faults = parse_faults(raw.get("faults", []), src, run.control_rate_hz, run.ticks)
+    _check_faults(faults, plant_cls, link.transport, src)
+    if faults:
+        resolved["faults"] = [plain(f.spec) for f in faults]
     return Config(src, run, link, plant, controller, board, profile, measure, command, warnings, tune,
-                  resolved)
+                  resolved, faults)
+
+
+def _check_faults(faults: tuple[Fault, ...], plant_cls: type[PlantModel], transport: str, src: str) -> None:
+    """What each fault names exists on this plant and path: the motor (the plant's
+    :class:`~hil_bridge.core.protocols.MotorFaults`), the sensor and its signal count (HIL_SENSOR's
+    groups over MAVLink, else the plant's :class:`~hil_bridge.core.protocols.SensorFaults`)."""
+    motors = hook(plant_cls, MotorFaults)
+    sensors = hook(plant_cls, SensorFaults)
+    for i, f in enumerate(faults):
+        if isinstance(f.spec, MotorFault):
+            if motors is None:
+                raise ConfigError(src, f"faults[{i}].kind", f"expected a plant with motors that can fail "
+                                  f"(hil_bridge.core.protocols.MotorFaults); {plant_cls.__name__} has none")
+            if f.spec.motor > motors.motor_count:
+                raise ConfigError(src, f"faults[{i}].motor", f"expected a motor 1 .. {motors.motor_count}, "
+                                  f"got {f.spec.motor}")
+        if (isinstance(f.spec, (SensorFault, GpsJump)) and transport != "mavlink" and sensors is None):
+            raise ConfigError(src, f"faults[{i}].kind", f"expected a plant that names its sensors "
+                              f"(hil_bridge.core.protocols.SensorFaults) for a {f.kind} fault; "
+                              f"{plant_cls.__name__} does not")
+    if transport == "mavlink":
+        check_sizes(faults, {k: len(v) for k, v in HIL_SENSORS.items()}, src, "over MAVLink (HIL_SENSOR)")
+    elif sensors is not None:
+        check_sizes(faults, {k: len(v) for k, v in sensors.sensor_signals.items()}, src,
+                    f"of {plant_cls.__name__}")
 
 
 def record_columns(plant_cls: type[PlantModel], law_cls: type[ControlLaw[object]]) -> int:

@@ -39,7 +39,7 @@ from hil_bridge.core.protocols import ConfigTypes, Parts, Px4Sample
 from hil_bridge.core.signals import SignalTable
 from plant_node.integrators import INTEGRATORS, Derivatives
 from plant_node.px4_sensors import Home, Px4Sensors, SensorNoise, gps_fields, specific_force_frd
-from plant_node.quadrotor import QuadrotorInitial, QuadrotorPlant, euler_coefficients
+from plant_node.quadrotor import SENSOR_SIGNALS, QuadrotorInitial, QuadrotorPlant, euler_coefficients
 
 POS = {"min_exclusive": 0.0}
 NONNEG = {"min": 0.0}
@@ -211,6 +211,9 @@ class MultirotorPlant:
     outputs: ClassVar[SignalTable] = QuadrotorPlant.outputs
     inputs: ClassVar[SignalTable] = SignalTable.of(("m1", "1"), ("m2", "1"), ("m3", "1"), ("m4", "1"))
     extras: ClassVar[SignalTable] = QuadrotorPlant.extras
+    motor_count: ClassVar[int] = 4
+    sensor_signals: ClassVar[Mapping[str, tuple[str, ...]]] = SENSOR_SIGNALS
+    position_enu: ClassVar[tuple[str, str, str]] = ("x", "y", "z")
 
     @classmethod
     def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
@@ -228,6 +231,7 @@ class MultirotorPlant:
         self._rng = rng
         self._sensors: Px4Sensors | None = None  # built on first use: the field model takes a moment
         self._motor_order: list[int] | None = None
+        self._w_scale = [1.0] * 4
 
     @property
     def motor_order(self) -> list[int]:
@@ -289,7 +293,12 @@ class MultirotorPlant:
     def rotor_commands(self, u: Sequence[float]) -> list[float]:
         """Commanded rotor speeds (rad/s): the normalised commands, clipped to [0, 1], times w_max."""
         w_max = self.params.rotor_speed_max_rad_s
-        return [min(max(c, 0.0), 1.0) * w_max for c in u]
+        return [min(max(c, 0.0), 1.0) * w_max * s for c, s in zip(u, self._w_scale)]
+
+    def set_motor_efficiency(self, efficiency: Sequence[float]) -> None:
+        """Rotor i (our order: input m(i+1)) gives ``efficiency[i]`` of its thrust: it reaches
+        sqrt(efficiency) of the commanded speed (thrust b w^2), as a motor short of power would."""
+        self._w_scale = [math.sqrt(e) for e in efficiency]
 
     def initial_state(self) -> list[float]:
         i = self.initial
@@ -317,7 +326,9 @@ class MultirotorPlant:
 
 
 if TYPE_CHECKING:  # mypy holds the classes to the plugin contract (hil_bridge.core.protocols)
-    from hil_bridge.core.protocols import PlantModel, Px4Plant
+    from hil_bridge.core.protocols import MotorFaults, PlantModel, Px4Plant, SensorFaults
 
     _plant: type[PlantModel] = MultirotorPlant
     _px4: type[Px4Plant] = MultirotorPlant
+    _motors: type[MotorFaults] = MultirotorPlant
+    _sensors: type[SensorFaults] = MultirotorPlant

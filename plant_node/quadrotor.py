@@ -131,6 +131,15 @@ def derivatives(x: np.ndarray, w_cmd: np.ndarray, c: np.ndarray) -> np.ndarray:
     return out
 
 
+SENSOR_SIGNALS: Mapping[str, tuple[str, ...]] = {
+    "imu": ("phi", "theta", "phi_dot", "theta_dot", "psi_dot"),
+    "mag": ("psi",),
+    "baro": ("z",),
+    "gps": ("x", "y", "z", "vx", "vy", "vz"),
+}
+"""Which outputs each sensor measures, for sensor faults (the attitude from the IMU, the heading
+from the magnetometer, the height from the barometer, position and velocity from the GPS)."""
+
 RK4, EULER = 0, 1
 METHODS = {"rk4": RK4, "euler": EULER}
 
@@ -202,6 +211,10 @@ class QuadrotorPlant:
     extras: ClassVar[SignalTable] = SignalTable.of(
         ("w1_cmd", "rad/s"), ("w2_cmd", "rad/s"), ("w3_cmd", "rad/s"), ("w4_cmd", "rad/s"))
 
+    motor_count: ClassVar[int] = 4
+    sensor_signals: ClassVar[Mapping[str, tuple[str, ...]]] = SENSOR_SIGNALS
+    position_enu: ClassVar[tuple[str, str, str]] = ("x", "y", "z")
+
     @classmethod
     def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
         return {"params": QuadrotorParams, "initial": QuadrotorInitial}
@@ -216,6 +229,7 @@ class QuadrotorPlant:
         self.coefficients = coefficients(self.params)
         self.mixer = mixer_coefficients(self.params)
         self.method = METHODS[self.params.integrator]
+        self._w_scale: np.ndarray | None = None
         # Load the compiled kernels now, not in the first tick (hil_bridge.core.compiled: warm-up).
         self.advance(self.initial_state(), self.safe_input(), 0)
 
@@ -228,6 +242,8 @@ class QuadrotorPlant:
                 count: int | None = None) -> list[float]:
         n = self.substeps - first if count is None else count
         w = mix_speeds(np.asarray(u, float), self.mixer)
+        if self._w_scale is not None:
+            w = w * self._w_scale
         nxt: list[float] = advance_state(np.asarray(x, float), w, self.coefficients, self.h, n,
                                          self.method).tolist()
         return nxt
@@ -236,8 +252,15 @@ class QuadrotorPlant:
         return list(x[:12])
 
     def extras_row(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
-        w: list[float] = mix_speeds(np.asarray(u, float), self.mixer).tolist()
-        return w
+        w = mix_speeds(np.asarray(u, float), self.mixer)
+        out: list[float] = (w if self._w_scale is None else w * self._w_scale).tolist()
+        return out
+
+    def set_motor_efficiency(self, efficiency: Sequence[float]) -> None:
+        """Rotor i gives ``efficiency[i]`` of its thrust: it reaches sqrt(efficiency) of the
+        commanded speed (thrust b w^2), as a motor short of power would (the mixer does not know)."""
+        healthy = all(e == 1.0 for e in efficiency)
+        self._w_scale = None if healthy else np.sqrt(np.asarray(efficiency, float))
 
     def safe_input(self) -> list[float]:
         """Motors off: zero thrust and torques, so the mixer commands every rotor to w_min."""
@@ -245,6 +268,8 @@ class QuadrotorPlant:
 
 
 if TYPE_CHECKING:  # mypy holds the classes to the plugin contract (hil_bridge.core.protocols)
-    from hil_bridge.core.protocols import PlantModel
+    from hil_bridge.core.protocols import MotorFaults, PlantModel, SensorFaults
 
     _plant: type[PlantModel] = QuadrotorPlant
+    _motors: type[MotorFaults] = QuadrotorPlant
+    _sensors: type[SensorFaults] = QuadrotorPlant

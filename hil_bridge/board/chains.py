@@ -209,11 +209,20 @@ class MeasureIn:
         self.held: Sequence[float] = [s.safe_value * s.volts_per_unit + s.offset_v for s in specs]
         self.missing = 0
 
-    def __call__(self, tick: int, wire: Sequence[float]) -> list[float]:
+    def __call__(self, tick: int, wire: Sequence[float], lost: bool = False) -> list[float]:
+        """What the law reads at ``tick``; ``lost``: the frame sent at ``tick`` never arrives
+        (a link outage), and the last one holds (or the safe values, as ``on_missing`` says)."""
         if self.ideal:
+            if lost:
+                self.missing += 1
+                if self.link.on_missing == "safe":
+                    return [s.safe_value for s in self.specs]
+                return list(self.held)
+            self.held = wire
             return list(wire)
         now = tick * self.substeps
-        self.inbox.push(now, wire)
+        if not lost:
+            self.inbox.push(now, wire)
         released = self.inbox.release(now)
         if released:
             self.held = released[-1][1]

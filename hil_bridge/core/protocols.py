@@ -29,6 +29,10 @@ protocol                  on      what the bridge does with it
                                   linearises about (else the reference at t = 0, held)
 :class:`SmoothPart`       law     ``smooth_equivalent()``: the same law without its terms that have no
                                   slope, for linearising (SMC: its sign(s) switching)
+:class:`MotorFaults`      plant   ``motor_count`` + ``set_motor_efficiency(eff)``: a ``motor`` fault of
+                                  ``[[faults]]`` (:mod:`hil_bridge.board.faults`)
+:class:`SensorFaults`     plant   ``sensor_signals`` + ``position_enu``: which outputs each sensor
+                                  measures, for ``sensor`` and ``gps_jump`` faults on our links
 ========================  ======  ====================================================================
 
 Fused compiled loops of one plant and one law are not a hook on either: they are a
@@ -287,6 +291,39 @@ class Px4Law(Protocol):
         ...
 
 
+class MotorFaults(Protocol):
+    """A plant whose motors can lose thrust (``[[faults]]`` of ``kind = "motor"``).
+
+    Example (a plant whose inputs are its motors' normalised commands)::
+
+        motor_count: ClassVar[int] = 4
+
+        def set_motor_efficiency(self, efficiency):
+            self._scale = [math.sqrt(e) for e in efficiency]  # speed sqrt(e): thrust e
+
+    and :meth:`PlantModel.advance` then uses ``_scale``. The bridge calls it at the first tick
+    and at every tick where a motor fault starts or ends, before the tick's step."""
+
+    motor_count: ClassVar[int]
+    """How many motors ``[[faults]] motor = N`` may name (1 .. motor_count)."""
+
+    def set_motor_efficiency(self, efficiency: Sequence[float]) -> None:
+        """From now on motor ``i`` (0-based) gives ``efficiency[i]`` (0-1) of the thrust it would
+        give healthy: the one parameter the bridge changes while a run goes on."""
+        ...
+
+
+class SensorFaults(Protocol):
+    """A plant that says which of its outputs each sensor measures, so that ``[[faults]]`` can
+    fail a sensor (``kind = "sensor"``) or make the GPS jump (``gps_jump``) on our links. (Over
+    MAVLink the sensors are HIL_SENSOR's groups: no hook is needed.)"""
+
+    sensor_signals: ClassVar[Mapping[str, tuple[str, ...]]]
+    """Sensor name (``imu``, ``mag``, ``baro``, ``gps``) -> the names of the outputs it measures."""
+    position_enu: ClassVar[tuple[str, str, str]]
+    """The outputs that are the position east, north and up (m): where a GPS jump lands."""
+
+
 # -- fused loops ------------------------------------------------------------------------------
 
 
@@ -353,7 +390,7 @@ def lacks(obj: object, protocol: type) -> list[str]:
 
 
 OPTIONAL: dict[str, tuple[type, ...]] = {
-    "plant": (ChecksConfig, AdvancesTimeline, Summarizes, Plots, Px4Plant),
+    "plant": (ChecksConfig, AdvancesTimeline, Summarizes, Plots, Px4Plant, MotorFaults, SensorFaults),
     "law": (ChecksConfig, RecordsExtras, Px4Law, OperatingRef, SmoothPart),
 }
 """The optional hooks of each kind of plugin (the table in this module's docstring)."""

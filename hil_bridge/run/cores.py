@@ -22,14 +22,18 @@ from typing import Any
 import numpy as np
 
 from hil_bridge.board.chains import CommandIn, CommandOut, CommandSpec, MeasureIn, MeasureOut
+from hil_bridge.board.faults import FaultSchedule, SignalFaults, fault_rng
+from hil_bridge.board.impair import ImpairmentSpec
 from hil_bridge.config import Config
 from hil_bridge.core.constants import NS_PER_S
 from hil_bridge.core.exits import Exit
 from hil_bridge.core.protocols import (
     AdvancesTimeline,
     ControlLaw,
+    MotorFaults,
     PlantModel,
     RecordsExtras,
+    SensorFaults,
     Timeline,
     hook,
 )
@@ -81,14 +85,47 @@ class PlantCore:
         self.groups = layout.meta
         self._stretches = hook(m, AdvancesTimeline)
         """Optional: the model's own step through a tick cut into stretches (one call, not one each)."""
+        self.faults = FaultSchedule(cfg.faults)
+        """``[[faults]]``: every loop calls :meth:`begin` at the top of each tick."""
+        self._motors = hook(m, MotorFaults) if self.faults.motors else None
+        self._sensing: SignalFaults | None = None
+        sensors = hook(m, SensorFaults)
+        if self.faults.sensing and sensors is not None and cfg.link.transport != "mavlink":
+            names = m.outputs.names
+            groups = {s: [names.index(n) for n in sig] for s, sig in sensors.sensor_signals.items()}
+            east, north, up = (names.index(n) for n in sensors.position_enu)
+            self._sensing = SignalFaults(self.faults, groups, [(north, 1.0), (east, 1.0), (up, -1.0)],
+                                         fault_rng(cfg.run.seed))
+            self._safe = [cfg.measure[n].safe_value for n in names]
+
+    def begin(self, tick: int) -> list[dict[str, Any]]:
+        """The faults that start or end at ``tick`` (for events.jsonl), a motor fault already
+        applied to the model for the tick's step."""
+        if not self.faults:
+            return []
+        if self._motors is not None:
+            eff = self.faults.motor_efficiency(tick, self._motors.motor_count)
+            if eff is not None:
+                self._motors.set_motor_efficiency(eff)
+        return self.faults.changes(tick)
 
     def outbound(self, x: Sequence[float], tick: int) -> list[float]:
-        """What the plant board puts on the wire at ``tick``: measurements through its chain."""
-        wire: list[float] = self.measure_out(self.model.measure(x, tick))
+        """What the plant board puts on the wire at ``tick``: measurements through its chain
+        (after the sensor faults in force)."""
+        y = self.model.measure(x, tick)
+        if self._sensing is not None:
+            y, dropped = self._sensing(tick, y)
+            for sensor in dropped:
+                for j in self._sensing.groups[sensor]:
+                    y[j] = self._safe[j]
+        wire: list[float] = self.measure_out(y)
         return wire
 
     def inbound(self, tick: int, wire: Sequence[float]) -> None:
-        """A command frame from the controller (for the link's impairment to deliver)."""
+        """A command frame from the controller (for the link's impairment to deliver; lost in a
+        ``down`` link outage)."""
+        if self.faults.links and self.faults.link_out(tick, "down"):
+            return
         self.command_in.receive(tick, wire)
 
     def timeline(self, tick: int) -> Timeline:
@@ -135,8 +172,13 @@ class ControllerCore:
         rngs = node_rngs(cfg.run.seed)
         self.law: ControlLaw[object] = build_law(cfg, rngs)
         law = self.law
-        self.measure_in = MeasureIn([cfg.measure[n] for n in law.inputs.names], cfg.profile, cfg.link.up,
+        # Over MAVLink the plant applies the up link (and its faults) to what it sends, so that a
+        # foreign autopilot meets them too (hil_bridge.run.px4): here it is ideal.
+        mavlink = cfg.link.transport == "mavlink"
+        self.measure_in = MeasureIn([cfg.measure[n] for n in law.inputs.names], cfg.profile,
+                                    ImpairmentSpec() if mavlink else cfg.link.up,
                                     cfg.substeps, cfg.plant.rate_hz, rngs[CONTROLLER_BOARD])
+        self.faults = FaultSchedule(() if mavlink else cfg.faults)
         # Commands that are not the plant's inputs (over MAVLink our controller mixes its U1..U4
         # to PX4's motor outputs) have no chain of their own: ideal.
         self.command_out = CommandOut([cfg.command.get(n, CommandSpec()) for n in law.outputs.names],
@@ -153,7 +195,7 @@ class ControllerCore:
     def step(self, tick: int, wire: Sequence[float]) -> tuple[list[float], list[float]]:
         """(tick, measurement frame) -> (command frame, record row with compute time 0:
         :func:`hil_bridge.core.records.controller_layout`)."""
-        y = self.measure_in(tick, wire)
+        y = self.measure_in(tick, wire, bool(self.faults.links) and self.faults.link_out(tick, "up"))
         t = tick / self.cfg.run.control_rate_hz
         ref = self.law.reference(t)
         try:
@@ -224,8 +266,8 @@ def simulate(cfg: Config, out_dir: Path) -> Outcome:
     prec = Recorder(out_dir / "plant", plant.columns, PLANT_TIMING, plant.groups)
     crec = Recorder(out_dir / "controller", ctrl.columns, CONTROLLER_TIMING, ctrl.groups)
     out = Outcome("offline")
-    loop = offline_loop(plant, ctrl)
     events = EventLog(out_dir / "events.jsonl", "offline")
+    loop = offline_loop(plant, ctrl, lambda e: events.emit(**e))
 
     def write(prows: np.ndarray, crows: np.ndarray) -> None:
         prec.write_block(prows)
@@ -368,6 +410,8 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
             for k in range(ticks):
                 if stop.set:
                     raise Interrupted("interrupted")
+                for e in core.begin(k):
+                    events.emit(**e)
                 lateness = missed = 0
                 next_deadline = None
                 if realtime:

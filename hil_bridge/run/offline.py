@@ -110,10 +110,13 @@ class PythonLoop:
     """The offline loop stepping the cores from Python, tick by tick: every chain, every plant
     and law. ``x`` is the plant state at the start of tick ``ticks``."""
 
-    def __init__(self, plant: PlantCore, ctrl: ControllerCore) -> None:
+    def __init__(self, plant: PlantCore, ctrl: ControllerCore,
+                 on_event: Callable[[dict[str, Any]], None] | None = None) -> None:
         self.plant, self.ctrl = plant, ctrl
         self.x: list[float] = plant.model.initial_state()
         self.ticks = 0
+        self.on_event = on_event
+        """Where the faults' starts and ends go (``events.jsonl``), if anywhere."""
 
     def run(self, n: int, write: Write) -> None:
         plant, ctrl = self.plant, self.ctrl
@@ -126,8 +129,13 @@ class PythonLoop:
             prows, crows = array("d"), array("d")  # new buffers: a sink may keep the arrays it got
 
         x = self.x
+        faulty = bool(plant.faults)
         try:
             for k in range(n):
+                if faulty:
+                    for e in plant.begin(k):
+                        if self.on_event is not None:
+                            self.on_event(e)
                 wire_u, crow = ctrl.step(k, plant.outbound(x, k))
                 _extend(crows, crow, widths[1], "controller")
                 plant.inbound(k, wire_u)
@@ -148,10 +156,14 @@ def _extend(rows: array[float], row: Sequence[float], width: int, record: str) -
     rows.extend(row)
 
 
-def offline_loop(plant: PlantCore, ctrl: ControllerCore) -> Loop:
+def offline_loop(plant: PlantCore, ctrl: ControllerCore,
+                 on_event: Callable[[dict[str, Any]], None] | None = None) -> Loop:
     """The compiled offline loop registered for this plant and law (a pairing's ``lane``), else
-    the :class:`PythonLoop` (always with ``HIL_PYTHON_LOOP=1``, to compare the two)."""
+    the :class:`PythonLoop` (always with ``HIL_PYTHON_LOOP=1``, to compare the two, and with
+    ``[[faults]]``, which the cores apply: ``on_event`` gets their starts and ends)."""
     fused = registry.pairing(type(plant.model), type(ctrl.law))
+    if plant.faults:
+        return PythonLoop(plant, ctrl, on_event)
     if fused is not None and fused.lane is not None and os.environ.get("HIL_PYTHON_LOOP") != "1":
         lane: Loop | None = fused.lane(plant, ctrl)
         if lane is not None:

@@ -23,6 +23,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from hil_bridge.board.chains import Inbox
+from hil_bridge.board.faults import (
+    HIL_SENSORS,
+    FaultSchedule,
+    SensorFault,
+    SignalFaults,
+    fault_rng,
+    ned_offset_deg,
+)
+from hil_bridge.board.impair import Impairment
 from hil_bridge.config import Config
 from hil_bridge.core.airframes import GeoOrigin
 from hil_bridge.core.constants import MAVLINK_DEG_SCALE, NS_PER_S
@@ -34,11 +44,19 @@ from hil_bridge.core.coordinates import (
     rotation_from_quaternion,
 )
 from hil_bridge.core.exits import Exit
-from hil_bridge.core.protocols import Px4Law, Px4Plant, VehicleTruth, hook
+from hil_bridge.core.protocols import Px4Law, Px4Plant, Px4Sample, VehicleTruth, hook
 from hil_bridge.core.records import EventLog, Recorder
 from hil_bridge.link.base import WAIT_SLICE_S, EndpointError, Interrupted, PeerLost
 from hil_bridge.link.endpoints import parse_address
-from hil_bridge.link.mavlink_codec import MavlinkCodec, load_signing_key
+from hil_bridge.link.mavlink_codec import (
+    ACCEL_BITS,
+    ALL_SENSOR_BITS,
+    BARO_BITS,
+    GYRO_BITS,
+    MAG_BITS,
+    MavlinkCodec,
+    load_signing_key,
+)
 from hil_bridge.link.mavlink_transport import ByteLink, open_link
 from hil_bridge.run.clock import wait_until
 from hil_bridge.run.cores import (
@@ -51,6 +69,7 @@ from hil_bridge.run.cores import (
     StopFlag,
     start_node,
 )
+from hil_bridge.run.offline import CONTROLLER_BOARD, node_rngs
 
 EARTH_RADIUS_M = 6_378_137.0
 SIM_COMPONENT = 51
@@ -161,6 +180,104 @@ def _shell(role: str, cfg: Config, out_dir: Path, cpu: int,
     return out
 
 
+SENSOR_BITS = {"imu": ACCEL_BITS | GYRO_BITS, "mag": MAG_BITS, "baro": BARO_BITS}
+"""HIL_SENSOR's fields_updated bits of each sensor: a sensor that drops out has its bits cleared."""
+_HIL_INDEX = {name: i for i, name in enumerate(n for group in HIL_SENSORS.values() for n in group)}
+HIL_GROUPS = {s: [_HIL_INDEX[n] for n in names] for s, names in HIL_SENSORS.items()}
+
+
+class UpFrame:
+    """What the plant sends for one step, once its sensors' faults are applied: PX4's sample,
+    the fields_updated of HIL_SENSOR, and whether the GPS sends."""
+
+    __slots__ = ("fields_updated", "gps", "sample")
+
+    def __init__(self, sample: Px4Sample, fields_updated: int, gps: bool) -> None:
+        self.sample, self.fields_updated, self.gps = sample, fields_updated, gps
+
+
+class HilFaults:
+    """``[[faults]]`` on PX4's sensor messages: the sensors are HIL_SENSOR's groups
+    (:data:`hil_bridge.board.faults.HIL_SENSORS`) and the GPS's position."""
+
+    def __init__(self, schedule: FaultSchedule, seed: int) -> None:
+        self.schedule = schedule
+        gps = HIL_GROUPS["gps"]
+        self.signals = SignalFaults(schedule, HIL_GROUPS, [(j, 1.0) for j in gps], fault_rng(seed))
+        self._stuck_gps: dict[str, int] | None = None
+
+    def __call__(self, tick: int, s: Px4Sample, gps_due: bool) -> UpFrame:
+        sensor = s["sensor"]
+        flat = [*sensor["accel_frd"], *sensor["gyro_frd"], *sensor["mag_frd_gauss"],
+                sensor["abs_pressure_hpa"], 0.0, 0.0, 0.0]  # then the GPS's shift north, east, down (m)
+        out, dropped = self.signals(tick, flat)
+        gps = dict(s["gps"])
+        n, e, d = out[-3:]
+        if n or e or d:  # a jump or noise on the GPS position (m)
+            dlat, dlon = ned_offset_deg(gps["lat"] / 1e7, n, e)
+            gps["lat"] += round(dlat * 1e7)
+            gps["lon"] += round(dlon * 1e7)
+            gps["alt"] -= round(d * 1000)
+        stuck = any(f.active(tick) and isinstance(f.spec, SensorFault) and f.spec.sensor == "gps"
+                    and f.spec.mode == "stuck" for f in self.schedule.sensing)
+        if stuck:
+            if self._stuck_gps is None:
+                self._stuck_gps = gps
+            gps = self._stuck_gps
+        else:
+            self._stuck_gps = None
+        sample: Px4Sample = {**s, "gps": gps,
+                             "sensor": {**sensor, "accel_frd": tuple(out[0:3]), "gyro_frd": tuple(out[3:6]),
+                                        "mag_frd_gauss": tuple(out[6:9]), "abs_pressure_hpa": out[9]}}
+        bits = ALL_SENSOR_BITS
+        for name in dropped:
+            bits &= ~SENSOR_BITS.get(name, 0)
+        return UpFrame(sample, bits, gps_due and "gps" not in dropped)
+
+
+class UpLink:
+    """The plant -> autopilot direction of the MAVLink path: each step's frame through
+    ``link.up`` (:class:`hil_bridge.board.impair.Impairment`, in virtual time, seeded) and the
+    ``up`` link outages. The step then sends the newest frame that has arrived: its values, the
+    step's own time. A step at which none has arrived sends HIL_SENSOR with ``fields_updated``
+    0 (PX4's clock moves on, no sensor is updated), the last ground truth again, and no HIL_GPS;
+    so a delay of n ticks delays every sensor by n steps."""
+
+    def __init__(self, cfg: Config, faults: FaultSchedule) -> None:
+        self.substeps, self.faults = cfg.substeps, faults
+        rng = node_rngs(cfg.run.seed)[CONTROLLER_BOARD]  # what the up link draws from on our links
+        self.inbox = Inbox(Impairment(cfg.link.up, cfg.plant.rate_hz, rng))
+        self.ideal = cfg.link.up.ideal and not faults.links
+        self.frames: dict[int, UpFrame] = {}
+        self.held: UpFrame | None = None
+        self.missing = self.superseded = 0
+
+    def __call__(self, tick: int, frame: UpFrame) -> tuple[UpFrame, bool]:
+        """(the frame to send at ``tick``, whether it is new)."""
+        if self.ideal:
+            return frame, True
+        if not (self.faults.links and self.faults.link_out(tick, "up")):
+            self.frames[tick] = frame
+            self.inbox.push(tick * self.substeps, (float(tick),))
+        released = self.inbox.release(tick * self.substeps)
+        if not released:
+            self.missing += 1
+            held = self.held if self.held is not None else frame
+            return UpFrame(held.sample, 0, False), False
+        self.superseded += len(released) - 1
+        sent = [int(v[0]) for _, v in released]
+        newest = self.frames[sent[-1]]
+        gps = any(self.frames[k].gps for k in sent)
+        for k in [k for k in self.frames if k <= max(sent)]:
+            del self.frames[k]  # (a duplicate of a frame already sent is not looked up again)
+        self.held = newest
+        return UpFrame(newest.sample, newest.fields_updated, gps), True
+
+    def stats(self) -> dict[str, Any]:
+        return {"up": self.inbox.impairment.stats(), "up_missing": self.missing,
+                "up_superseded": self.superseded}
+
+
 def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
     """Serve PX4's simulator interface with the configured plant (a
     :class:`~hil_bridge.core.protocols.Px4Plant`): as fast as the autopilot answers (lockstep
@@ -175,6 +292,8 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
     rate = cfg.run.control_rate_hz
     gps_every = max(1, round(rate / px4.px4_gps_rate_hz))
     state: dict[str, Any] = {"x": model.initial_state(), "tick": 0}
+    up = UpLink(cfg, core.faults)
+    hil_faults = HilFaults(core.faults, cfg.run.seed) if core.faults.sensing else None
 
     def loop(out: Outcome, stop: StopFlag, tlog: Tlog, events: EventLog) -> None:
         conn = open_link(endpoint, "simulator", cfg.link.connect_timeout_s, stop)
@@ -192,15 +311,25 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
             for k in range(cfg.run.ticks):
                 t_usec = k * 1_000_000 // rate
                 lateness = wait_until(start_ns + k * NS_PER_S // rate, cfg.run.spin_us * 1000) if paced else 0
-                s = px4.px4_sample(x, u)
-                sensor = s["sensor"]
+                for e in core.begin(k):
+                    events.emit(**e)
+                sampled = px4.px4_sample(x, u)
+                gps_due = k % gps_every == 0
+                frame = (hil_faults(k, sampled, gps_due) if hil_faults is not None
+                         else UpFrame(sampled, ALL_SENSOR_BITS, gps_due))
+                frame, fresh = up(k, frame)
+                s, sensor = frame.sample, frame.sample["sensor"]
                 msgs = [codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["truth"],
                                                    s["accel_frd_mg"])]
-                if k % gps_every == 0:
+                if frame.gps:
                     msgs.append(codec.hil_gps(t_usec, s["gps"]))
                 msgs.append(codec.hil_sensor(t_usec, sensor["accel_frd"], sensor["gyro_frd"],
                                              sensor["mag_frd_gauss"], sensor["abs_pressure_hpa"],
-                                             sensor["pressure_alt_m"], sensor["temperature_c"]))
+                                             sensor["pressure_alt_m"], sensor["temperature_c"],
+                                             frame.fields_updated))
+                # A step without a new IMU sample may go unanswered (PX4's controllers run on the
+                # gyro): it is not waited for, and its command holds.
+                expect = fresh and frame.fields_updated & SENSOR_BITS["imu"] == SENSOR_BITS["imu"]
                 sent = time.monotonic_ns()
                 if lockstep_from is None and sent - start_ns > free_run_ns:
                     raise PeerLost(f"no HIL_ACTUATOR_CONTROLS within {cfg.link.connect_timeout_s:g} s of "
@@ -208,14 +337,14 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 stream.send(*msgs)
                 # Free-run: wait at most until the next step's wall time. Lockstep: for this answer.
                 if lockstep_from is not None:
-                    deadline = sent + int(cfg.link.timeout_s * NS_PER_S)
+                    deadline = sent + int(cfg.link.timeout_s * NS_PER_S) if expect else sent
                 else:
                     deadline = start_ns + (k + 1) * NS_PER_S // rate
                 answer = None
-                while answer is None:
+                while answer is None and (expect or lockstep_from is None):
                     m = stream.next(deadline)
                     if m is None:
-                        if lockstep_from is not None:
+                        if lockstep_from is not None and expect:
                             raise PeerLost(f"no HIL_ACTUATOR_CONTROLS for step {k} within "
                                            f"{cfg.link.timeout_s:g} s{signing_hint(codec.counters)}")
                         break
@@ -237,6 +366,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                         lockstep_from = k
                     u = px4.from_px4(list(answer.controls))
                 core.inbound(k, u)  # free-running without an answer: the last command holds
+                # (core.inbound: the down link's impairments, faults and chain, as on our links)
                 rtt = time.monotonic_ns() - sent if answer is not None else -1
                 timeline = core.timeline(k)
                 # A step sent while free-running is not a miss: no answer was due (PX4 is booting).
@@ -250,6 +380,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
         finally:
             out.wall_s = time.perf_counter() - t0
             out.frames = stream.counters()
+            out.extra["chains"] = {**core.chain_stats(), **up.stats()}
             conn.close()  # PX4's clock is ours: closing is how it learns we stopped
 
     def on_fault(reason: str) -> dict[str, Any]:
