@@ -214,8 +214,9 @@ class Config:
     @property
     def resolved_shared(self) -> dict[str, Any]:
         """The resolved configuration less the keys local to one machine (:data:`LOCAL_KEYS`)."""
-        return {s: {k: v for k, v in t.items() if f"{s}.{k}" not in LOCAL_KEYS} if isinstance(t, Mapping) else t
-                for s, t in self.resolved.items()}  # (``faults`` is a list of tables)
+        return {s: ({k: v for k, v in t.items() if f"{s}.{k}" not in LOCAL_KEYS}
+                    if isinstance(t, Mapping) else t)  # (``faults`` is a list of tables)
+                for s, t in self.resolved.items()}
 
     @property
     def hash(self) -> str:

@@ -24,9 +24,10 @@ def describe(tp: Any) -> str:
     origin = typing.get_origin(tp)
     if origin is tuple:
         args = typing.get_args(tp)
+        item = describe(args[0]).removeprefix("an ").removeprefix("a ")
         if len(args) == 2 and args[1] is Ellipsis:
-            return f"a list of {describe(args[0])}s"
-        return f"a list of {len(args)} {describe(args[0])}s"
+            return f"a list of {item}s"
+        return f"a list of {len(args)} {item}s"
     return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
         tp, getattr(tp, "__name__", str(tp)))
 
