@@ -104,12 +104,20 @@ def test_link_up_delays_hil_sensor_and_link_down_the_commands_by_their_ticks(tmp
     gps0, gps1 = seen0["HIL_GPS"], seen1["HIL_GPS"]
     assert [g.time_usec for g in gps0[:3]] == [0, 100_000, 200_000]
     assert [g.time_usec for g in gps1[:3]] == [DELAY * 4000, 100_000 + DELAY * 4000, 200_000 + DELAY * 4000]
-    rec = load_record(late / "plant")
+    # Commands: from lockstep on (the plant free-runs at real time until the first answer, so
+    # that step depends on the machine's load), the command answered at step k - 2.
     hover = MultirotorParams().hover_command()
-    for k in (10, 50, 149):  # the command answered at step k - 2 (float32 on the wire)
-        assert rec["m1"][k] == pytest.approx(hover * (0.5 + 0.001 * (k - 2)), rel=1e-6)
-        assert load_record(ideal / "plant")["m1"][k] == pytest.approx(hover * (0.5 + 0.001 * k), rel=1e-6)
-    assert list(rec["m1"][:2]) == [0.0, 0.0]  # motors off until the first command lands
+    for run, lag in ((ideal, 0), (late, 2)):
+        rec, start = load_record(run / "plant"), lockstep_tick(run)
+        assert start < 100, "lockstep came too late to check the commands"
+        for k in range(max(start, DELAY) + 5, STEPS, 10):  # (float32 on the wire)
+            assert rec["m1"][k] == pytest.approx(hover * (0.5 + 0.001 * (k - lag)), rel=1e-6), k
+        assert list(rec["m1"][:lag]) == [0.0] * lag  # motors off until the first command lands
+
+
+def lockstep_tick(run: Path) -> int:
+    (tick,) = [int(e["tick"]) for e in events(run) if e["event"] == "lockstep"]  # type: ignore[call-overload]
+    return tick
 
 
 def test_sensor_faults_and_a_gps_jump_reach_px4s_messages(tmp_path: Path, procs: Processes) -> None:
