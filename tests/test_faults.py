@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import QUAD, events, hil
+from conftest import CONFIGS, QUAD, events, hil
 from hil_bridge.core.records import load_record
 
 SHORT = ("--set", "run.duration_s=3.0")
@@ -171,3 +171,20 @@ def test_our_pid_levels_the_quadrotor_again_on_a_motor_at_60_percent(tmp_path: P
     err = np.hypot(p1["x"] - c1["x_ref"], p1["y"] - c1["y_ref"])
     err0 = np.hypot(p0["x"] - c0["x_ref"], p0["y"] - c0["y_ref"])
     assert err[2499] > 0.3 and err0[2499] < 0.05
+
+
+@pytest.mark.parametrize("fault, expected", [
+    ('kind = "motor"\nmotor = 1', "expected a plant with motors that can fail"),
+    ('kind = "sensor"\nsensor = "imu"', "expected a plant that names its sensors"),
+    ('kind = "gps_jump"\noffset_ned_m = [1.0, 0.0, 0.0]', "expected a plant that names its sensors"),
+])
+def test_a_fault_the_plant_cannot_have_is_refused(tmp_path: Path, fault: str, expected: str) -> None:
+    """The shunt active filter has no motors and names no sensors: only a link outage applies."""
+    path = tmp_path / "sapf.toml"
+    window = "start_tick = 1\nend_tick = 2\n"
+    path.write_text((CONFIGS / "sapf-sc.toml").read_text() + f"\n[[faults]]\n{fault}\n{window}")
+    r = hil("check", str(path))
+    assert r.returncode == 2 and f"{path}: faults[0].kind: {expected}" in r.stderr, r.stderr
+    link = tmp_path / "sapf-link.toml"
+    link.write_text((CONFIGS / "sapf-sc.toml").read_text() + f'\n[[faults]]\nkind = "link"\n{window}')
+    assert hil("check", str(link)).returncode == 0

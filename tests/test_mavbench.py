@@ -13,8 +13,11 @@ import pytest
 from pymavlink import mavutil
 
 from conftest import CONFIGS, Processes, events, free_tcp_port
+from hil_bridge import config
+from hil_bridge.board.faults import FaultSchedule
 from hil_bridge.core.records import load_record
 from hil_bridge.link.mavlink_codec import ALL_SENSOR_BITS, MAG_BITS
+from hil_bridge.run.px4 import UpFrame, UpLink
 from plant_node.multirotor import MultirotorParams
 
 MAV = CONFIGS / "quadrotor-pid-mavlink.toml"
@@ -167,3 +170,27 @@ end_tick = 120
     windows = [(20, 30), (40, 60), (50, 120)]
     assert sorted(seen_events) == sorted([(what, i, tick) for i, (a, b) in enumerate(windows)
                                           for what, tick in (("fault_start", a), ("fault_end", b))])
+
+
+def test_the_up_link_with_jitter_loss_duplicates_and_reordering_is_seeded() -> None:
+    """Every step sends one frame: the last to arrive, or (none arrived) the one before with no
+    sensor updated; what is lost, duplicated and reordered is the seed's, the same each time."""
+    lossy = ["link.up.delay_s=0.008", "link.up.jitter_s=0.006", "link.up.jitter_dist='normal'",
+             "link.up.loss='random'", "link.up.loss_p=0.2", "link.up.duplicate=0.2", "link.up.reorder=true"]
+
+    def steps(seed: int) -> tuple[list[tuple[int, int, bool]], dict[str, Any]]:
+        cfg = config.load(MAV, [*lossy, f"run.seed={seed}"])
+        up = UpLink(cfg, FaultSchedule(cfg.faults))
+        sent = []
+        for k in range(2000):
+            frame, fresh = up(k, UpFrame({"k": k}, ALL_SENSOR_BITS, k % 25 == 0))  # type: ignore[typeddict-unknown-key]
+            sent.append((frame.sample["k"], frame.fields_updated, fresh))  # type: ignore[typeddict-item]
+        return sent, up.stats()
+
+    a, stats = steps(1)
+    assert a == steps(1)[0] and a != steps(2)[0]
+    assert stats["up"]["lost"] > 300 and stats["up"]["duplicated"] > 300
+    assert sum(not fresh for _, _, fresh in a) == stats["up_missing"] > 0
+    assert all(bits == (ALL_SENSOR_BITS if fresh else 0) for _, bits, fresh in a)
+    ages = [k - s for k, (s, _, fresh) in enumerate(a) if fresh]
+    assert min(ages) >= 0 and any(a[k + 1][0] < a[k][0] for k in range(len(a) - 1))  # reordered

@@ -25,7 +25,7 @@ from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
@@ -43,6 +43,7 @@ from hil_bridge.board.converters import (
 )
 from hil_bridge.board.impair import Impairment, ImpairmentSpec
 
+V = TypeVar("V")
 BOARDS_DIR = Path(__file__).resolve().parent / "profiles"
 IDEAL = "ideal"
 
@@ -144,17 +145,19 @@ def _maybe(spec: ConverterSpec | None, rng: np.random.Generator | None = None) -
     return Converter(spec, rng) if spec is not None else None
 
 
-class Inbox:
-    """The receiving end of one direction: frames queued by due sub-step, released in time."""
+class Inbox(Generic[V]):
+    """The receiving end of one direction: frames queued by due sub-step, released in time (a
+    frame is whatever the sender pushes: a list of values here, a whole MAVLink step in
+    :mod:`hil_bridge.run.px4`)."""
 
     def __init__(self, impairment: Impairment) -> None:
         self.impairment = impairment
         self._fifo = not impairment.spec.reorder  # due times never decrease: a queue suffices
-        self._queue: list[tuple[int, int, Sequence[float]]] = []
-        self._line: deque[tuple[int, Sequence[float]]] = deque()
+        self._queue: list[tuple[int, int, V]] = []
+        self._line: deque[tuple[int, V]] = deque()
         self._order = 0
 
-    def push(self, send_substep: int, values: Sequence[float]) -> None:
+    def push(self, send_substep: int, values: V) -> None:
         for due in self.impairment.deliveries(send_substep):
             if self._fifo:
                 self._line.append((due, values))
@@ -162,7 +165,7 @@ class Inbox:
                 heapq.heappush(self._queue, (due, self._order, values))  # arrival order breaks ties
                 self._order += 1
 
-    def release(self, until_substep: int) -> list[tuple[int, Sequence[float]]]:
+    def release(self, until_substep: int) -> list[tuple[int, V]]:
         """Every frame due at or before ``until_substep``, in arrival order."""
         out = []
         if self._fifo:
@@ -203,7 +206,7 @@ class MeasureIn:
                  substeps: int, plant_rate_hz: int, rng: np.random.Generator) -> None:
         self.specs, self.substeps, self.link = specs, substeps, link
         self.ideal = link.ideal and all(s == MeasureSpec() for s in specs)
-        self.inbox = Inbox(Impairment(link, plant_rate_hz, rng))
+        self.inbox: Inbox[Sequence[float]] = Inbox(Impairment(link, plant_rate_hz, rng))
         self.adcs = [_maybe(profile.converter("adc", s.adc), rng) for s in specs]
         self.bank = ConverterBank(self.adcs, post=[(1.0 / s.volts_per_unit, s.offset_v) for s in specs])
         self.held: Sequence[float] = [s.safe_value * s.volts_per_unit + s.offset_v for s in specs]
@@ -281,7 +284,7 @@ class CommandIn:
                  rng: np.random.Generator) -> None:
         self.specs, self.substeps, self.link, self.h = specs, substeps, link, 1.0 / plant_rate_hz
         self.ideal = link.ideal and all(s.output == IDEAL for s in specs)
-        self.inbox = Inbox(Impairment(link, plant_rate_hz, rng))
+        self.inbox: Inbox[Sequence[float]] = Inbox(Impairment(link, plant_rate_hz, rng))
         self.adcs = [_maybe(profile.converter("adc", s.adc), rng) if s.output == "dac" else None
                      for s in specs]
         self.pwms = [Pwm(profile.pwm[s.pwm], s.carrier_hz, s.dead_time_s, s.alignment)

@@ -238,17 +238,16 @@ class HilFaults:
 class UpLink:
     """The plant -> autopilot direction of the MAVLink path: each step's frame through
     ``link.up`` (:class:`hil_bridge.board.impair.Impairment`, in virtual time, seeded) and the
-    ``up`` link outages. The step then sends the newest frame that has arrived: its values, the
-    step's own time. A step at which none has arrived sends HIL_SENSOR with ``fields_updated``
+    ``up`` link outages. The step then sends the last frame to arrive (in arrival order, as on
+    our links: with ``reorder`` an older one may come last), its values at the step's own time. A step at which none has arrived sends HIL_SENSOR with ``fields_updated``
     0 (PX4's clock moves on, no sensor is updated), the last ground truth again, and no HIL_GPS;
     so a delay of n ticks delays every sensor by n steps."""
 
     def __init__(self, cfg: Config, faults: FaultSchedule) -> None:
         self.substeps, self.faults = cfg.substeps, faults
         rng = node_rngs(cfg.run.seed)[CONTROLLER_BOARD]  # what the up link draws from on our links
-        self.inbox = Inbox(Impairment(cfg.link.up, cfg.plant.rate_hz, rng))
+        self.inbox: Inbox[UpFrame] = Inbox(Impairment(cfg.link.up, cfg.plant.rate_hz, rng))
         self.ideal = cfg.link.up.ideal and not faults.links
-        self.frames: dict[int, UpFrame] = {}
         self.held: UpFrame | None = None
         self.missing = self.superseded = 0
 
@@ -257,21 +256,15 @@ class UpLink:
         if self.ideal:
             return frame, True
         if not (self.faults.links and self.faults.link_out(tick, "up")):
-            self.frames[tick] = frame
-            self.inbox.push(tick * self.substeps, (float(tick),))
-        released = self.inbox.release(tick * self.substeps)
+            self.inbox.push(tick * self.substeps, frame)
+        released = [f for _, f in self.inbox.release(tick * self.substeps)]
         if not released:
             self.missing += 1
             held = self.held if self.held is not None else frame
             return UpFrame(held.sample, 0, False), False
         self.superseded += len(released) - 1
-        sent = [int(v[0]) for _, v in released]
-        newest = self.frames[sent[-1]]
-        gps = any(self.frames[k].gps for k in sent)
-        for k in [k for k in self.frames if k <= max(sent)]:
-            del self.frames[k]  # (a duplicate of a frame already sent is not looked up again)
-        self.held = newest
-        return UpFrame(newest.sample, newest.fields_updated, gps), True
+        self.held = newest = released[-1]  # in arrival order, as on our links
+        return UpFrame(newest.sample, newest.fields_updated, any(f.gps for f in released)), True
 
     def stats(self) -> dict[str, Any]:
         return {"up": self.inbox.impairment.stats(), "up_missing": self.missing,
