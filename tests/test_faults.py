@@ -3,6 +3,7 @@ reproducible as a run without them (offline equals lockstep, the same seed the s
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -117,6 +118,11 @@ def test_lockstep_with_faults_equals_offline_and_records_each_start_and_end(tmp_
     off = [(e["event"], e["fault"], e["tick"]) for e in events(offline)
            if str(e["event"]).startswith("fault_")]
     assert sorted(off) == sorted(seen)
+    kinds = ["motor", "sensor", "sensor", "link", "link", "gps_jump"]
+    for folder in (run, offline):  # and summary.json (`hil report`) lists them
+        listed = json.loads((folder / "summary.json").read_text())["faults"]
+        assert [(f["kind"], f["start_tick"], f["end_tick"]) for f in listed] == [
+            (k, a, b) for k, (a, b) in zip(kinds, windows)]
 
 
 def test_the_same_seed_gives_the_same_record_and_another_seed_another(tmp_path: Path) -> None:

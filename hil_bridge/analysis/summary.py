@@ -172,6 +172,28 @@ def _security_warnings(run_dir: Path) -> list[str]:
     return out
 
 
+def _faults(run_dir: Path) -> list[dict[str, Any]]:
+    """The faults the run went through (``[[faults]]``), from the ``fault_start`` and
+    ``fault_end`` events of the node that applied them (the plant, or the offline run): each
+    fault's fields, with ``start_tick`` and ``end_tick`` (None if the run ended first)."""
+    log = run_dir / "events.jsonl"
+    if not log.exists():
+        return []
+    faults: dict[int, dict[str, Any]] = {}
+    with open(log) as f:
+        for line in f:
+            if '"fault_' not in line:
+                continue
+            e = json.loads(line)
+            if e.get("source") not in ("plant", "offline") or e.get("event") not in ("fault_start",
+                                                                                     "fault_end"):
+                continue
+            fields = {k: v for k, v in e.items() if k not in ("wall_time", "source", "pid", "event", "tick")}
+            entry = faults.setdefault(int(e["fault"]), {**fields, "end_tick": None})
+            entry["start_tick" if e["event"] == "fault_start" else "end_tick"] = e["tick"]
+    return [faults[i] for i in sorted(faults)]
+
+
 def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_hash: str = "",
               verdict: tuple[int, str] | None = None) -> dict[str, Any]:
     """Compute the summary of ``run_dir`` and write it as ``summary.json``.
@@ -215,6 +237,9 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
     flight = flight_figures(run_dir)
     if flight is not None:  # an autopilot flown by our ground station (hil px4)
         out["flight"] = flight
+    faults = _faults(run_dir)
+    if faults:
+        out["faults"] = faults
     warnings = _security_warnings(run_dir)
     if warnings:
         out["warnings"] = warnings
@@ -225,6 +250,19 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
 
 def _fmt(v: Any, unit: str = "") -> str:
     return "-" if v is None else f"{v:.4g}{unit}"
+
+
+def _fault_text(f: dict[str, Any]) -> str:
+    kind = f["kind"]
+    if kind == "motor":
+        return f"motor {f['motor']} at {f['efficiency']:g}"
+    if kind == "sensor":
+        return f"{f['sensor']} {f['mode']}"
+    if kind == "link":
+        return f"link {f['direction']} out"
+    if kind == "gps_jump":
+        return f"GPS jump {f['offset_ned_m']} m NED"
+    return str(kind)
 
 
 def format_summary(s: dict[str, Any]) -> str:
@@ -284,6 +322,9 @@ def format_summary(s: dict[str, Any]) -> str:
     if "flight" in s:
         from hil_bridge.analysis.flight import format_flight
         lines.extend(format_flight(s["flight"]))
+    for f in s.get("faults", ()):
+        end = "the end" if f["end_tick"] is None else f"tick {f['end_tick']}"
+        lines.append(f"fault {f['fault']}: {_fault_text(f)}, tick {f['start_tick']} to {end}")
     lines.extend(f"warning: {w}" for w in s.get("warnings", ()))
     lines.append(f"exit {s['exit']['code']}: {s['exit']['reason']}")
     return "\n".join(lines)

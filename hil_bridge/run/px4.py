@@ -239,9 +239,10 @@ class UpLink:
     """The plant -> autopilot direction of the MAVLink path: each step's frame through
     ``link.up`` (:class:`hil_bridge.board.impair.Impairment`, in virtual time, seeded) and the
     ``up`` link outages. The step then sends the last frame to arrive (in arrival order, as on
-    our links: with ``reorder`` an older one may come last), its values at the step's own time. A step at which none has arrived sends HIL_SENSOR with ``fields_updated``
-    0 (PX4's clock moves on, no sensor is updated), the last ground truth again, and no HIL_GPS;
-    so a delay of n ticks delays every sensor by n steps."""
+    our links: with ``reorder`` an older one may come last), its values at the step's own time.
+    A step at which none has arrived sends HIL_SENSOR with ``fields_updated`` 0 (PX4's clock
+    moves on, no sensor is updated), the last ground truth again, and no HIL_GPS; so a delay
+    of n ticks delays every sensor by n steps."""
 
     def __init__(self, cfg: Config, faults: FaultSchedule) -> None:
         self.substeps, self.faults = cfg.substeps, faults
