@@ -344,7 +344,7 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
     faults = parse_faults(raw.get("faults", []), src, run.control_rate_hz, run.ticks)
     _check_faults(faults, plant_cls, link.transport, src)
     if faults:
-        resolved["faults"] = [plain(f.spec) for f in faults]
+        resolved["faults"] = [f.describe() for f in faults]  # (the window as given: unset keys left out)
     return Config(src, run, link, plant, controller, board, profile, measure, command, warnings, tune,
                   resolved, faults)
 

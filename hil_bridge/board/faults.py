@@ -50,11 +50,15 @@ for the GPS, metres north, east, down of its position."""
 
 @dataclass(frozen=True)
 class Window:
+    """When a fault acts: from its start (a tick, or a time in s) to its end, excluded. Exactly
+    one of ``start_tick`` and ``start_s`` is given, and one of ``end_tick`` and ``end_s``
+    (:data:`UNSET` marks the other)."""
+
     kind: str
-    start_tick: int = field(default=UNSET, metadata={"min": UNSET})
-    start_s: float = field(default=UNSET, metadata={"min": UNSET})
-    end_tick: int = field(default=UNSET, metadata={"min": UNSET})
-    end_s: float = field(default=UNSET, metadata={"min": UNSET})
+    start_tick: int = field(default=UNSET, metadata={"min": 0})
+    start_s: float = field(default=float(UNSET), metadata={"min": 0.0})
+    end_tick: int = field(default=UNSET, metadata={"min": 0})
+    end_s: float = field(default=float(UNSET), metadata={"min": 0.0})
 
 
 @dataclass(frozen=True)
@@ -153,9 +157,9 @@ def parse_faults(raw: Any, src: str, control_rate_hz: int, ticks: int) -> tuple[
 
 def _tick(spec: Window, which: str, key: str, src: str, rate: int) -> int:
     tick, t = getattr(spec, f"{which}_tick"), getattr(spec, f"{which}_s")
-    if (tick == UNSET) == (t == UNSET) or min(tick, t) < UNSET or UNSET < t < 0:
+    if (tick == UNSET) == (t == UNSET):
         raise ConfigError(src, f"{key}.{which}_tick", f"expected either {which}_tick or {which}_s "
-                          f"(one of them, >= 0)")
+                          "(one of them)")
     return int(tick) if tick != UNSET else round(t * rate)
 
 
