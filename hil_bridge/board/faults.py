@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from hil_bridge.core.errors import ConfigError
+from hil_bridge.core.protocols import Px4Sample
 from hil_bridge.core.tables import build, plain
 
 SENSORS = ("imu", "mag", "baro", "gps")
@@ -271,6 +272,48 @@ class SignalFaults:
                 for j, a in zip(idx, per):
                     out[j] += a if spec.mode == "bias" else a * float(self.rng.standard_normal())
         return out, dropped
+
+
+_HIL_INDEX = {name: i for i, name in enumerate(n for group in HIL_SENSORS.values() for n in group)}
+HIL_GROUPS = {s: [_HIL_INDEX[n] for n in names] for s, names in HIL_SENSORS.items()}
+"""Each sensor's indices in the vector :class:`Px4Faults` builds of a :data:`Px4Sample`."""
+
+
+class Px4Faults:
+    """Sensor faults and GPS jumps on what a plant sends PX4 (a :class:`Px4Sample`): the
+    sensors are HIL_SENSOR's groups (:data:`HIL_SENSORS`) and the GPS's position, moved in
+    degE7 and mm. Who sends it turns a dropped sensor into cleared ``fields_updated`` bits."""
+
+    def __init__(self, schedule: FaultSchedule, seed: int) -> None:
+        self.schedule = schedule
+        north_east_down = [(j, 1.0) for j in HIL_GROUPS["gps"]]
+        self.signals = SignalFaults(schedule, HIL_GROUPS, north_east_down, fault_rng(seed))
+        self._stuck_gps: dict[str, int] | None = None
+
+    def __call__(self, tick: int, s: Px4Sample) -> tuple[Px4Sample, set[str]]:
+        """(the sample with the faults in force at ``tick`` applied, the sensors that drop out)."""
+        sensor = s["sensor"]
+        flat = [*sensor["accel_frd"], *sensor["gyro_frd"], *sensor["mag_frd_gauss"],
+                sensor["abs_pressure_hpa"], 0.0, 0.0, 0.0]  # then the GPS's shift north, east, down (m)
+        out, dropped = self.signals(tick, flat)
+        gps = dict(s["gps"])
+        n, e, d = out[-3:]
+        if n or e or d:  # a jump or noise on the GPS position (m)
+            dlat, dlon = ned_offset_deg(gps["lat"] / 1e7, n, e)
+            gps["lat"] += round(dlat * 1e7)
+            gps["lon"] += round(dlon * 1e7)
+            gps["alt"] -= round(d * 1000)
+        if any(f.active(tick) and isinstance(f.spec, SensorFault) and f.spec.sensor == "gps"
+               and f.spec.mode == "stuck" for f in self.schedule.sensing):
+            if self._stuck_gps is None:
+                self._stuck_gps = gps
+            gps = self._stuck_gps
+        else:
+            self._stuck_gps = None
+        sample: Px4Sample = {**s, "gps": gps,
+                             "sensor": {**sensor, "accel_frd": tuple(out[0:3]), "gyro_frd": tuple(out[3:6]),
+                                        "mag_frd_gauss": tuple(out[6:9]), "abs_pressure_hpa": out[9]}}
+        return sample, dropped
 
 
 def ned_offset_deg(lat_deg: float, north_m: float, east_m: float) -> tuple[float, float]:

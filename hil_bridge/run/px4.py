@@ -24,14 +24,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from hil_bridge.board.chains import Inbox
-from hil_bridge.board.faults import (
-    HIL_SENSORS,
-    FaultSchedule,
-    SensorFault,
-    SignalFaults,
-    fault_rng,
-    ned_offset_deg,
-)
+from hil_bridge.board.faults import FaultSchedule, Px4Faults
 from hil_bridge.board.impair import Impairment
 from hil_bridge.config import Config
 from hil_bridge.core.airframes import GeoOrigin
@@ -182,8 +175,6 @@ def _shell(role: str, cfg: Config, out_dir: Path, cpu: int,
 
 SENSOR_BITS = {"imu": ACCEL_BITS | GYRO_BITS, "mag": MAG_BITS, "baro": BARO_BITS}
 """HIL_SENSOR's fields_updated bits of each sensor: a sensor that drops out has its bits cleared."""
-_HIL_INDEX = {name: i for i, name in enumerate(n for group in HIL_SENSORS.values() for n in group)}
-HIL_GROUPS = {s: [_HIL_INDEX[n] for n in names] for s, names in HIL_SENSORS.items()}
 
 
 class UpFrame:
@@ -194,45 +185,6 @@ class UpFrame:
 
     def __init__(self, sample: Px4Sample, fields_updated: int, gps: bool) -> None:
         self.sample, self.fields_updated, self.gps = sample, fields_updated, gps
-
-
-class HilFaults:
-    """``[[faults]]`` on PX4's sensor messages: the sensors are HIL_SENSOR's groups
-    (:data:`hil_bridge.board.faults.HIL_SENSORS`) and the GPS's position."""
-
-    def __init__(self, schedule: FaultSchedule, seed: int) -> None:
-        self.schedule = schedule
-        gps = HIL_GROUPS["gps"]
-        self.signals = SignalFaults(schedule, HIL_GROUPS, [(j, 1.0) for j in gps], fault_rng(seed))
-        self._stuck_gps: dict[str, int] | None = None
-
-    def __call__(self, tick: int, s: Px4Sample, gps_due: bool) -> UpFrame:
-        sensor = s["sensor"]
-        flat = [*sensor["accel_frd"], *sensor["gyro_frd"], *sensor["mag_frd_gauss"],
-                sensor["abs_pressure_hpa"], 0.0, 0.0, 0.0]  # then the GPS's shift north, east, down (m)
-        out, dropped = self.signals(tick, flat)
-        gps = dict(s["gps"])
-        n, e, d = out[-3:]
-        if n or e or d:  # a jump or noise on the GPS position (m)
-            dlat, dlon = ned_offset_deg(gps["lat"] / 1e7, n, e)
-            gps["lat"] += round(dlat * 1e7)
-            gps["lon"] += round(dlon * 1e7)
-            gps["alt"] -= round(d * 1000)
-        stuck = any(f.active(tick) and isinstance(f.spec, SensorFault) and f.spec.sensor == "gps"
-                    and f.spec.mode == "stuck" for f in self.schedule.sensing)
-        if stuck:
-            if self._stuck_gps is None:
-                self._stuck_gps = gps
-            gps = self._stuck_gps
-        else:
-            self._stuck_gps = None
-        sample: Px4Sample = {**s, "gps": gps,
-                             "sensor": {**sensor, "accel_frd": tuple(out[0:3]), "gyro_frd": tuple(out[3:6]),
-                                        "mag_frd_gauss": tuple(out[6:9]), "abs_pressure_hpa": out[9]}}
-        bits = ALL_SENSOR_BITS
-        for name in dropped:
-            bits &= ~SENSOR_BITS.get(name, 0)
-        return UpFrame(sample, bits, gps_due and "gps" not in dropped)
 
 
 class UpLink:
@@ -287,7 +239,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
     gps_every = max(1, round(rate / px4.px4_gps_rate_hz))
     state: dict[str, Any] = {"x": model.initial_state(), "tick": 0}
     up = UpLink(cfg, core.faults)
-    hil_faults = HilFaults(core.faults, cfg.run.seed) if core.faults.sensing else None
+    px4_faults = Px4Faults(core.faults, cfg.run.seed) if core.faults.sensing else None
 
     def loop(out: Outcome, stop: StopFlag, tlog: Tlog, events: EventLog) -> None:
         conn = open_link(endpoint, "simulator", cfg.link.connect_timeout_s, stop)
@@ -309,8 +261,13 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                     events.emit(**e)
                 sampled = px4.px4_sample(x, u)
                 gps_due = k % gps_every == 0
-                frame = (hil_faults(k, sampled, gps_due) if hil_faults is not None
-                         else UpFrame(sampled, ALL_SENSOR_BITS, gps_due))
+                dropped: set[str] = set()
+                if px4_faults is not None:
+                    sampled, dropped = px4_faults(k, sampled)
+                bits = ALL_SENSOR_BITS
+                for name in dropped:  # a sensor that drops out updates nothing (the GPS: no HIL_GPS)
+                    bits &= ~SENSOR_BITS.get(name, 0)
+                frame = UpFrame(sampled, bits, gps_due and "gps" not in dropped)
                 frame, fresh = up(k, frame)
                 s, sensor = frame.sample, frame.sample["sensor"]
                 msgs = [codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["truth"],
