@@ -226,12 +226,12 @@ class MultirotorPlant:
         self.px4: Px4Spec = parts["px4"]
         self.dt_s, self.substeps, self.h = dt_s, substeps, dt_s / substeps
         self._c = kernel_coefficients(self.params)
+        self._w_scale = [1.0] * 4  # each rotor's share of its commanded speed (MotorFaults)
         # Load the compiled kernels now, not in the first tick (hil_bridge.core.compiled: warm-up).
         self.advance(self.initial_state(), self.safe_input(), 0)
         self._rng = rng
         self._sensors: Px4Sensors | None = None  # built on first use: the field model takes a moment
         self._motor_order: list[int] | None = None
-        self._w_scale = [1.0] * 4
 
     @property
     def motor_order(self) -> list[int]:
