@@ -44,6 +44,12 @@ def _with_config(p: argparse.ArgumentParser) -> None:
                    help="override a value, e.g. --set run.duration_s=5 (repeatable; VALUE is TOML)")
 
 
+def _with_scheduler(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT|local:N", help="run each run as a task on a "
+                   "Dask cluster: a scheduler's address, or a LocalCluster of N worker processes "
+                   "(default: the local process pool; needs pip install 'hil-bench[dask]')")
+
+
 def cmd_check(args: argparse.Namespace) -> int:
     cfg = _load(args)
     if args.print:
@@ -243,8 +249,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if not cfg.tune.variables:
         raise ConfigError(args.config, "tune.variables", "expected at least one decision "
                                  'variable, e.g. "controller.params.x.t_s" = [0.05, 2.0]')
+    from hil_bridge.tools.sweep import connect_scheduler
+    scheduler = connect_scheduler(args.scheduler)  # exit 2 before the first run for a bad address
     try:
-        tuned, history, cost = tune(cfg, Path(args.config), args.method, out=out)
+        tuned, history, cost = tune(cfg, Path(args.config), args.method, out=out, scheduler=scheduler)
     except KeyboardInterrupt:
         from hil_bridge.tools.tune import tuned_paths
         tuned, history = tuned_paths(Path(args.config), out)
@@ -430,6 +438,7 @@ def parser() -> argparse.ArgumentParser:
     _with_config(p)
     p.add_argument("--method", choices=("pso", "de"), help="override tune.method")
     p.add_argument("--out", help="the tuned config (default: CONFIG-tuned.toml beside CONFIG)")
+    _with_scheduler(p)
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("table", help="run several configs and print one comparison table")
@@ -459,6 +468,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--hil", action="store_true", help="each run over two processes in lockstep")
     p.add_argument("--mode", choices=("realtime",), help="each run over two processes in real time")
     p.add_argument("--workers", type=int, default=2, help="offline runs at once (default 2)")
+    _with_scheduler(p)
     p.add_argument("--plot", metavar="NAME,...", help="metrics (dotted names or families such as itae) "
                    "to plot (default max_abs_error,itae,chattering,thd_pct)")
     p.add_argument("--keep-records", action="store_true", help="keep each run's records (large)")
@@ -480,6 +490,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="applied to every config")
     p.add_argument("--with-bench", metavar="FILE", help="search over FILE's board, chains and link")
     p.add_argument("--workers", type=int, default=2, help="offline runs at once (default 2)")
+    _with_scheduler(p)
+    p.add_argument("--linear", action="store_true", help="also the linear prediction (hil linear's delay "
+                   "or jitter margin) for a link.up/down.delay_s or jitter_s key")
     p.add_argument("--out", help="folder for margin.json and the runs (default runs/margin-TIMESTAMP)")
     p.set_defaults(func=cmd_margin)
 

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from hil_bridge.board.chains import BoardProfile, CommandSpec, MeasureSpec, load_profile
-from hil_bridge.board.converters import ConverterSpec, PwmSpec
+from hil_bridge.board.converters import CONVERTER_BITS, ConverterSpec, PwmSpec
 from hil_bridge.board.faults import (
     HIL_SENSORS,
     Fault,
@@ -134,12 +134,20 @@ class TuneSection:
     workers: int = field(default=2, metadata={"min": 1, "max": MAX_WORKERS})
 
 
+BITS_OVERRIDE = {"min": 0, "max": CONVERTER_BITS["max"]}
+"""``board.adc_bits``, ``board.dac_bits``: 0 (the profile's own), or a converter's resolution."""
+
+
 @dataclass(frozen=True)
 class BoardSection:
     profile: str = "ideal"
     """Converter figures and channel counts of both boards: ``ideal``, ``ds1104``, or a path."""
     warn_channels: bool = True
     """Warn when a config routes more signals through a converter than the board has channels."""
+    adc_bits: int = field(default=0, metadata=BITS_OVERRIDE)
+    """Resolution (bits) of every ADC of the profile, on both boards; 0: each keeps its own."""
+    dac_bits: int = field(default=0, metadata=BITS_OVERRIDE)
+    """Resolution (bits) of every DAC of the profile; 0: each keeps its own."""
 
 
 @dataclass(frozen=True)
@@ -309,7 +317,14 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         except (OSError, ValueError) as exc:
             raise ConfigError(src, "link.signing_key_file", f"expected a readable key file: {exc}") from None
     _check_security(link, src)
-    board = build(BoardSection, _section(raw, "board", src), "board", src)
+    board_raw = _section(raw, "board", src)
+    for key, kind in (("adc_bits", "ADC"), ("dac_bits", "DAC")):
+        bits = board_raw.get(key, 0)
+        if isinstance(bits, bool) or not isinstance(bits, int) or not 0 <= bits <= BITS_OVERRIDE["max"]:
+            raise ConfigError(src, f"board.{key}", f"expected an integer from {CONVERTER_BITS['min']} to "
+                              f"{BITS_OVERRIDE['max']} (the resolution of every {kind} of the board profile, "
+                              f"in bits) or 0 (each {kind} keeps the profile's), got {bits!r}")
+    board = build(BoardSection, board_raw, "board", src)
     try:
         profile = load_profile(board.profile)
     except FileNotFoundError as exc:
@@ -320,6 +335,12 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
     except UnicodeDecodeError as exc:
         raise ConfigError(src, "board.profile", f"expected a UTF-8 profile TOML file; {board.profile}: "
                           f"byte {exc.object[exc.start]:#04x} at offset {exc.start} is not UTF-8") from None
+    if board.adc_bits:
+        profile = dataclasses.replace(profile, adc={n: dataclasses.replace(c, bits=board.adc_bits)
+                                                    for n, c in profile.adc.items()})
+    if board.dac_bits:
+        profile = dataclasses.replace(profile, dac={n: dataclasses.replace(c, bits=board.dac_bits)
+                                                    for n, c in profile.dac.items()})
     plant_cls = plant.cls
     measure, measure_raw = _chains(raw, "measure", MeasureSpec, plant_cls.outputs.names, src)
     command, command_raw = _chains(raw, "command", CommandSpec, plant_cls.inputs.names, src)
@@ -331,6 +352,7 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         flat = {k: v for k, v in plain(section).items() if k != "parts"}
         resolved[name] = {**flat, **plain(section.parts)}
     warnings = _channel_warnings(measure, command, profile) if board.warn_channels else ()
+    warnings += _bits_warnings(board, measure, command)
     tune = _tune(raw, resolved, src)
     law_cls = controller.cls
     for plugin in (plant_cls, law_cls):  # a plugin's cross-key checks, e.g. one section against another
@@ -534,6 +556,19 @@ def _check_converters(measure: Mapping[str, MeasureSpec], command: Mapping[str, 
                 raise ConfigError(src, f"{key}.carrier_hz", f"expected at most half the plant's rate "
                                   f"(plant.rate_hz = {plant_rate_hz} Hz resolves switching instants to "
                                   f"{1e6 / plant_rate_hz:g} us), got {c.carrier_hz:g}")
+
+
+def _bits_warnings(board: BoardSection, measure: Mapping[str, MeasureSpec],
+                   command: Mapping[str, CommandSpec]) -> tuple[str, ...]:
+    """A sentence for ``board.adc_bits`` or ``dac_bits`` set where no chain uses such a converter."""
+    used = {"adc": any(m.adc != "ideal" for m in measure.values())
+            or any(c.output == "dac" and c.adc != "ideal" for c in command.values()),
+            "dac": any(m.dac != "ideal" for m in measure.values())
+            or any(c.output == "dac" and c.dac != "ideal" for c in command.values())}
+    return tuple(f"board.{kind}_bits = {bits} changes nothing: no signal's chain passes through a "
+                 f"{kind.upper()} (every [measure]/[command] {kind} is ideal)"
+                 for kind, bits in (("adc", board.adc_bits), ("dac", board.dac_bits))
+                 if bits and not used[kind])
 
 
 def _channel_warnings(measure: Mapping[str, MeasureSpec], command: Mapping[str, CommandSpec],

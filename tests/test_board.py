@@ -301,3 +301,48 @@ def test_the_esc_reads_the_pulse_at_its_own_rate() -> None:
     assert out[0] == [(0, [2.0])]            # ESC frame at sub-step 0
     assert out[1] == [(0, [2.0])]            # tick 1 starts at sub-step 10: no ESC frame in it
     assert out[2] == [(0, [4.0])]            # sub-step 20: the ESC takes the new pulse
+
+
+BENCH = QUAD.with_name("quadrotor-pid-ds1104.toml")
+
+
+def test_board_adc_bits_sets_every_adc_and_dac_bits_every_dac_of_the_profile() -> None:
+    own = config.load(BENCH)
+    assert {n: c.bits for n, c in own.profile.adc.items()} == {"adc16": 16, "adc12": 12}
+    cfg = config.load(BENCH, ["board.adc_bits=8"])
+    assert {n: c.bits for n, c in cfg.profile.adc.items()} == {"adc16": 8, "adc12": 8}
+    assert cfg.profile.dac == own.profile.dac and cfg.hash != own.hash
+    cfg = config.load(BENCH, ["board.dac_bits=10"])
+    assert cfg.profile.adc == own.profile.adc and cfg.profile.dac["dac"].bits == 10
+    assert cfg.profile.adc["adc12"].noise_v == own.profile.adc["adc12"].noise_v  # only the bits change
+    assert config.load(BENCH, ["board.adc_bits=0"]).profile == own.profile  # 0: the profile's own
+
+
+def test_fewer_adc_bits_fly_worse(tmp_path: Path) -> None:
+    from hil_bridge.analysis.summary import summarize
+    from hil_bridge.run.cores import simulate
+
+    def z_error(*overrides: str) -> float:
+        cfg = config.load(BENCH, ["run.duration_s=2.0", *overrides])
+        out = tmp_path / str(len(list(tmp_path.iterdir())))
+        out.mkdir()
+        simulate(cfg, out)
+        return float(summarize(out, "offline", cfg.run.control_rate_hz, cfg.run.name, cfg.hash)
+                      ["metrics"]["z"]["max_abs_error"])
+
+    assert z_error("board.adc_bits=6") > 2 * z_error("board.adc_bits=16")
+
+
+@pytest.mark.parametrize("value", ["33", "-1", "1.5", '"8"', "true"])
+@pytest.mark.parametrize("key", ["board.adc_bits", "board.dac_bits"])
+def test_board_bits_out_of_range_or_not_integers_are_refused(key: str, value: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        config.load(BENCH, [f"{key}={value}"])
+    assert info.value.source == str(BENCH) and info.value.key == key
+    assert "expected an integer from 1 to 32" in info.value.expected and "or 0" in info.value.expected
+
+
+def test_board_bits_on_a_board_without_converters_warn() -> None:
+    cfg = config.load(QUAD, ["board.adc_bits=8"])
+    assert any(w.startswith("board.adc_bits = 8 changes nothing") for w in cfg.warnings)
+    assert not any("bits" in w for w in config.load(BENCH, ["board.adc_bits=8"]).warnings)

@@ -130,7 +130,39 @@ def test_a_plugin_metric_the_summary_lacks_is_refused_after_the_nominal_run_alon
     assert len(list((out / "runs").iterdir())) == 1
 
 
+def test_linear_puts_the_linear_prediction_beside_the_nonlinear_margin(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The same numbers as ``hil linear`` (analysis.linear.linear_margins): the delay margin on top
+    of the config's command delay; the nonlinear search runs as without --linear."""
+    from hil_bridge.analysis.linear import linear_margins
+    lm = linear_margins(config.load(QUAD, [SHORT]))
+    s, printed = margin(tmp_path, capsys, "--key", "link.down.delay_s", "--range", "0:0.1", "--tol", "0.004",
+                       "--linear")
+    linear = s["result"]["linear"]
+    assert linear["value"] == 0.0 + lm.delay_margin_s and linear["delay_margin_s"] == lm.delay_margin_s
+    assert linear["jitter_margin_s"] == lm.jitter_margin_s > 0
+    assert f"linear prediction: link.down.delay_s tolerated up to {lm.delay_margin_s:.6g}" in printed
+    assert s["result"]["high"]["within_range"]  # the nonlinear margin, found as ever
+    s, printed = margin(tmp_path / "j", capsys, "--key", "link.up.jitter_s", "--range", "0:0.002", "--linear")
+    assert s["result"]["linear"]["value"] == pytest.approx(lm.jitter_margin_s)  # delay 0: spread [0, J]
+    assert "linear prediction: link.up.jitter_s tolerated up to" in printed
+
+
+def test_linear_refuses_the_filter_which_cannot_be_linearised(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "m"
+    assert cli.main(["margin", str(QUAD.with_name("sapf-sc.toml")), "--key", "link.up.delay_s",
+                     "--range", "0:0.001", "--linear", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "sapf-sc.toml: --linear: expected a loop that can be linearised" in err and "Traceback" not in err
+    assert not out.exists()  # refused before any run
+
+
 @pytest.mark.parametrize(("args", "named"), [
+    (["--key", "controller.params.phi.kd", "--range", "0:24", "--linear"],
+     "--linear: expected one of link.up.delay_s, link.down.delay_s, link.up.jitter_s, link.down.jitter_s"),
+    (["--key", "link.up.jitter_s", "--range", "0:0.1", "--set", 'link.up.jitter_dist="normal"', "--linear"],
+     '--linear: expected link.up.jitter_dist = "uniform"'),
     (["--key", "link.up.no_such_delay", "--range", "0:1"], "link.up.no_such_delay: expected the dotted key"),
     (["--key", "link.up.jitter_dist"], "expected a numeric value to search, but it is 'uniform'"),
     (["--key", "link.up.loss_p", "--range", "0:2"], "link.up.loss_p: expected a value <= 1.0, got 2.0"),

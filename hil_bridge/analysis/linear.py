@@ -487,3 +487,81 @@ def format_margins(cfg: Config, lm: LinearMargins) -> list[str]:
         f"{ms(lm.jitter_bound_s)})",
     ]
     return lines + [f"note: {n}" for n in lm.notes]
+
+
+PREDICTED_KEYS = ("link.up.delay_s", "link.down.delay_s", "link.up.jitter_s", "link.down.jitter_s")
+"""The config keys with a linear counterpart: a link's constant delay (the delay margin) and its
+uniform jitter (the jitter margin)."""
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The linear loop's tolerated value of one config key (:func:`predict`)."""
+
+    key: str
+    value_s: float
+    """The largest value of ``key`` at which the linearised loop is stable by the margin's
+    criterion (``inf``: every value is); for a jitter, a sufficient bound."""
+    margins: LinearMargins
+    how: str
+    """One sentence: which margin, how it maps onto the key."""
+
+
+def _link_ticks(cfg: Config, delay_s: float) -> int:
+    """Whole ticks a constant link delay takes in the bench, rounded up (a measurement is sampled
+    at the tick; a command delay between ticks is counted as the next whole tick)."""
+    return math.ceil(_delay_substeps(delay_s, cfg.plant.rate_hz) / cfg.substeps)
+
+
+def predict(cfg: Config, key: str) -> Prediction:
+    """The linear prediction of the tolerated value of ``key`` (one of :data:`PREDICTED_KEYS`).
+
+    - ``link.down.delay_s``: the config's value plus the delay margin (exact at the bench's
+      resolution, a sub-step). ``link.up.delay_s``: the same total delay, the measurement's part
+      in whole ticks (the controller samples it at the tick).
+    - ``link.X.jitter_s`` (``uniform``: the delay spreads over [delay - J, delay + J], clipped at
+      0): the largest J for which the spread, in whole ticks, is below Cervin et al.'s bound at
+      the spread's lower end (both links' constant delays in the base). A sufficient condition.
+
+    Raises :class:`NotLinearisable` for a loop that cannot be linearised, ValueError naming what
+    for a key or jitter distribution without a linear counterpart."""
+    if key not in PREDICTED_KEYS:
+        raise ValueError(f"one of {', '.join(PREDICTED_KEYS)} (the keys with a linear margin); "
+                         f"{key} has none")
+    _, direction, name = key.split(".")
+    link = getattr(cfg.link, direction)
+    other = cfg.link.down if direction == "up" else cfg.link.up
+    if name == "jitter_s" and link.jitter_dist != "uniform":
+        raise ValueError(f"link.{direction}.jitter_dist = \"uniform\" for a linear jitter margin (a delay "
+                         f"bounded in an interval); {link.jitter_dist} is unbounded")
+    lm = linear_margins(cfg)
+    if any(n.startswith("the linearised loop is unstable") for n in lm.notes):
+        return Prediction(key, 0.0, lm, "the linearised loop is unstable with the config's own delays")
+    if name == "delay_s":
+        if math.isinf(lm.delay_margin_s):
+            return Prediction(key, math.inf, lm, "every constant delay keeps the linear loop stable")
+        if direction == "down":
+            return Prediction(key, link.delay_s + lm.delay_margin_s, lm,
+                              "the config's delay plus the delay margin (exact to a sub-step)")
+        total = lm.delay_margin_s + lm.base_delay_s  # the largest total delay on the command path
+        down_s = lm.base_delay_s - _link_ticks(cfg, link.delay_s) * cfg.dt_s
+        ticks = math.floor((total - down_s) / cfg.dt_s + 1e-9)
+        return Prediction(key, max(ticks, 0) * cfg.dt_s, lm,
+                          "the delay margin's total delay, less the command's, in whole ticks")
+    lin, _ = linearise(cfg)
+    base = _link_ticks(cfg, other.delay_s)
+    d, dt = link.delay_s, cfg.dt_s
+    # the spread in ticks changes only where delay +- J crosses a whole tick: test each interval
+    edges = sorted({abs(k * dt - d) for k in range(0, 2 * _link_ticks(cfg, d) + 1024)} - {0.0})
+    bounds: dict[int, float] = {}
+    passed = 0.0
+    for i, edge in enumerate(edges):
+        for j in ((edges[i - 1] + edge) / 2.0 if i else edge / 2.0, edge):
+            lo, hi = base + _link_ticks(cfg, max(d - j, 0.0)), base + _link_ticks(cfg, d + j)
+            if lo not in bounds:
+                bounds[lo] = jitter_bound(lin, lo)
+            if not hi - lo < bounds[lo]:
+                return Prediction(key, passed, lm, "the largest uniform jitter whose spread, in whole "
+                                  "ticks, meets Cervin et al.'s bound (a sufficient condition)")
+            passed = j
+    return Prediction(key, math.inf, lm, "every spread tried meets Cervin et al.'s bound")

@@ -25,7 +25,7 @@ from typing import Any
 from hil_bridge import config
 from hil_bridge.core.errors import ConfigError
 from hil_bridge.core.exits import Exit
-from hil_bridge.tools.sweep import Runner, Task, check_metric, point_config
+from hil_bridge.tools.sweep import Runner, Task, check_metric, connect_scheduler, point_config
 
 MAX_DOUBLINGS = 30
 """Without ``--range``: how often the value may double from the nominal one before the search
@@ -98,7 +98,8 @@ class MarginSearch:
     """The search of ``key`` for one config (``path`` with ``overrides``, over ``bench``)."""
 
     def __init__(self, path: str, overrides: Sequence[str], bench: str | None, key: str,
-                 criterion: Criterion, seeds: int, quantile: float, workers: int, out: Path) -> None:
+                 criterion: Criterion, seeds: int, quantile: float, workers: int, out: Path,
+                 runner: Any = None) -> None:
         self.path, self.overrides, self.bench, self.key = path, tuple(overrides), bench, key
         self.criterion, self.seeds, self.quantile, self.workers, self.out = (criterion, seeds, quantile,
                                                                              workers, out)
@@ -115,7 +116,8 @@ class MarginSearch:
         self.cache: dict[float, float] = {}  # value -> failing fraction
         self.nominal_metric: dict[int, float] = {}
         self.search = Search(path, key, str(criterion), self.nominal)
-        self.runner = Runner(workers)
+        self.runner = runner if runner is not None else Runner(workers)
+        self.own_runner = runner is None  # a scheduler given is the caller's to close
 
     def value(self, v: float) -> Any:
         return round(v) if self.integer else float(v)
@@ -225,10 +227,12 @@ class MarginSearch:
         try:
             return self._run(span, tol)
         except BaseException:
-            self.runner.close(terminate=True)
+            if self.own_runner:
+                self.runner.close(terminate=True)
             raise
         finally:
-            self.runner.close()
+            if self.own_runner:
+                self.runner.close()
 
     def _run(self, span: tuple[float, float] | None, tol: float | None) -> Search:
         v0 = float(self.nominal)
@@ -322,6 +326,38 @@ def margin_value(s: Search) -> Any:
     return side["margin"] if side["within_range"] else f"{bound}{side['margin']:g}"
 
 
+def linear_prediction(m: MarginSearch) -> dict[str, Any]:
+    """``--linear``: the linear loop's tolerated value of the search's key, with both margins
+    (:func:`hil_bridge.analysis.linear.predict`, the code of ``hil linear``). A ConfigError (exit 2)
+    for a loop that cannot be linearised or a key without a linear counterpart."""
+    from hil_bridge.analysis.linear import NotLinearisable, predict
+    try:
+        p = predict(m.base, m.key)
+    except NotLinearisable as exc:
+        raise ConfigError(m.path, "--linear", f"expected a loop that can be linearised about its "
+                          f"operating point: {exc.what}") from None
+    except ValueError as exc:
+        raise ConfigError(m.path, "--linear", f"expected {exc}") from None
+    lm = p.margins
+
+    def finite(v: float) -> float | None:
+        return v if math.isfinite(v) else None  # JSON has no inf: null is "unbounded"
+
+    return {"value": finite(p.value_s), "how": p.how, "delay_margin_s": finite(lm.delay_margin_s),
+            "jitter_margin_s": finite(lm.jitter_margin_s), "base_delay_s": lm.base_delay_s,
+            "notes": list(lm.notes)}
+
+
+def describe_linear(key: str, linear: dict[str, Any]) -> str:
+    """The line ``--linear`` prints under a search's."""
+    def ms(v: float | None) -> str:
+        return "unbounded" if v is None else f"{v * 1e3:.6g} ms"
+
+    value = "unbounded" if linear["value"] is None else f"{linear['value']:.6g}"
+    return (f"  linear prediction: {key} tolerated up to {value} ({linear['how']}; delay margin "
+            f"{ms(linear['delay_margin_s'])}, jitter margin {ms(linear['jitter_margin_s'])})")
+
+
 def find(path: str, overrides: Sequence[str], bench: str | None, key: str, criterion: Criterion,
          span: tuple[float, float] | None, tol: float | None, seeds: int, quantile: float, workers: int,
          out: Path) -> Search:
@@ -343,24 +379,45 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError("command line", "--tol", f"expected a positive number, got {args.tol:g}")
     if args.workers < 1:
         raise ConfigError("command line", "--workers", f"expected at least 1, got {args.workers}")
+    if args.scheduler:
+        from hil_bridge.tools.scheduler import parse_scheduler
+        parse_scheduler(args.scheduler)
     out = Path(args.out) if args.out else Path("runs") / f"margin-{time.strftime('%Y%m%d-%H%M%S')}"
     searches = [MarginSearch(p, args.set, args.with_bench, args.key, criterion, args.seeds, args.quantile,
                              args.workers, out) for p in args.configs]  # every config checked first
     for m in searches:
         m.validate(span)
+    linear = [linear_prediction(m) for m in searches] if args.linear else None
+    scheduler = connect_scheduler(args.scheduler)  # before the folder: exit 2 leaves none
+    try:
+        return _search_all(args, searches, scheduler, out, criterion, span, linear)
+    finally:
+        if scheduler is not None:
+            scheduler.close()
+
+
+def _search_all(args: argparse.Namespace, searches: list[MarginSearch], scheduler: Any, out: Path,
+                criterion: Criterion, span: tuple[float, float] | None,
+                linear: list[dict[str, Any]] | None) -> int:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(str(out), "--out", f"expected a folder that can be made: {exc.strerror}") from None
+    if scheduler is not None:
+        for m in searches:
+            m.runner, m.own_runner = scheduler, False
     results = []
     code = int(Exit.OK)
-    for m in searches:
+    for i, m in enumerate(searches):
         try:
             s = m.run(span, args.tol)
         except RuntimeError as exc:
             print(f"hil margin: {m.path}: {exc}", file=sys.stderr)
             return int(Exit.FAILED)
         print(describe(s), flush=True)
+        if linear is not None:
+            s.result["linear"] = linear[i]
+            print(describe_linear(m.key, linear[i]), flush=True)
         if s.result.get("problem"):
             code = int(Exit.FAILED)
         results.append(asdict(s))

@@ -539,9 +539,11 @@ def plot_sweep(spec: SweepSpec, rows: list[dict[str, Any]], folder: Path) -> lis
 
 
 def sweep(spec: SweepSpec, out: Path, workers: int, resume: bool = False, quiet: bool = False,
-          keep_records: bool = False) -> int:
+          keep_records: bool = False, scheduler: Any = None) -> int:
     """Run every missing run of ``spec`` into ``out``; returns the exit code of ``hil sweep``
-    (0 when every run ran, whatever each run's own exit code: that is in its row)."""
+    (0 when every run ran, whatever each run's own exit code: that is in its row). ``scheduler``:
+    a connected :class:`hil_bridge.tools.scheduler.DaskRunner` to run them on (closed here), else
+    a pool of ``workers``."""
     from tqdm import tqdm
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
@@ -564,7 +566,7 @@ def sweep(spec: SweepSpec, out: Path, workers: int, resume: bool = False, quiet:
             bar.update()
 
         try:
-            with Runner(workers) as runner:
+            with scheduler or Runner(workers) as runner:
                 runner.run(todo, keep)
         except KeyboardInterrupt:
             bar.close()
@@ -592,6 +594,9 @@ def main(args: argparse.Namespace) -> int:
                       args.seeds, tuple(args.set), args.with_bench, how, plots)
     if args.workers < 1:
         raise ConfigError("command line", "--workers", f"expected at least 1, got {args.workers}")
+    if args.scheduler:
+        from hil_bridge.tools.scheduler import parse_scheduler
+        parse_scheduler(args.scheduler)
     if args.resume:
         out = Path(args.resume)
         try:
@@ -624,9 +629,29 @@ def main(args: argparse.Namespace) -> int:
             if out.exists() and any(out.iterdir()):
                 raise ConfigError(str(out), "--out", "expected an empty or new folder (or --resume "
                                   "to finish the sweep in it)")
-            out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise ConfigError(str(out), "--out", f"expected a folder that can be made: {exc.strerror}") \
                 from None
+    scheduler = connect_scheduler(args.scheduler, spec.how)  # before the folder: exit 2 leaves none
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        if scheduler is not None:
+            scheduler.close()
+        raise ConfigError(str(out), "--out", f"expected a folder that can be made: {exc.strerror}") from None
     workers = 1 if spec.how == "realtime" else args.workers
-    return sweep(spec, out, workers, resume=bool(args.resume), keep_records=args.keep_records)
+    return sweep(spec, out, workers, resume=bool(args.resume), keep_records=args.keep_records,
+                 scheduler=scheduler)
+
+
+def connect_scheduler(address: str | None, how: str = "offline") -> Any:
+    """``--scheduler``: a connected DaskRunner, or None for the local pool. ConfigError (exit 2) for
+    a bad address, an unreachable scheduler, or real-time runs (one at a time, on this machine)."""
+    if address is None:
+        return None
+    from hil_bridge.tools.scheduler import DaskRunner, parse_scheduler
+    parse_scheduler(address)
+    if how == "realtime":
+        raise ConfigError("command line", "--scheduler", "expected none with --mode realtime: real-time "
+                          "runs run one at a time on this machine")
+    return DaskRunner(address)

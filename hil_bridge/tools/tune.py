@@ -124,16 +124,19 @@ def _evaluate(job: tuple[dict[str, Any], list[str], list[float], str]) -> float:
 class SwarmEvaluator:
     """Costs of a whole swarm at once: flown in one compiled call where the law offers it
     (a pairing's ``swarm``, on ``workers`` threads), else over a process pool of ``workers``
-    (or in this process with 1 worker). ``batched = False`` forces the pool."""
+    (or in this process with 1 worker). ``batched = False`` forces the pool. ``scheduler`` (a
+    :class:`hil_bridge.tools.scheduler.DaskRunner`) takes the pool's place, one task per particle's
+    run, and the compiled swarm's too: whoever asks for a cluster wants the runs spread on it."""
 
-    def __init__(self, cfg: Config, workers: int, batched: bool = True) -> None:
+    def __init__(self, cfg: Config, workers: int, batched: bool = True, scheduler: Any = None) -> None:
         self.resolved = dict(copy.deepcopy(dict(cfg.resolved)))
         if cfg.tune.duration_s > 0:  # tune on a shorter scenario than the run's
             self.resolved["run"]["duration_s"] = cfg.tune.duration_s
         self.keys = list(cfg.tune.variables)
         self.src = cfg.source
         self.workers = workers
-        fused = registry.pairing(cfg.plant.cls, cfg.controller.cls) if batched else None
+        self.scheduler = scheduler
+        fused = registry.pairing(cfg.plant.cls, cfg.controller.cls) if batched and scheduler is None else None
         self.batch = fused.swarm if fused is not None else None
         self.pool: Any = None
         self.evaluations = 0
@@ -152,12 +155,16 @@ class SwarmEvaluator:
                                  flight_cost(c, c.tune, flight.states[i], flight.references[i],
                                              flight.commands[i]) for i, c in enumerate(cfgs)])
         jobs = [(self.resolved, self.keys, r, self.src) for r in rows]
+        if self.scheduler is not None:
+            return np.asarray(self.scheduler.map(_evaluate, jobs))
         if self.workers > 1 and self.pool is None:
             self.pool = multiprocessing.get_context("fork").Pool(self.workers)
         costs = self.pool.map(_evaluate, jobs) if self.pool else [_evaluate(j) for j in jobs]
         return np.asarray(costs)
 
     def close(self) -> None:
+        if self.scheduler is not None:
+            self.scheduler.close()
         if self.pool:
             self.pool.terminate()
             self.pool.join()
@@ -191,16 +198,17 @@ def _atomic_write(path: Path, text: str) -> None:
 
 
 def tune(cfg: Config, config_path: Path, method: str | None = None, quiet: bool = False,
-         out: Path | None = None) -> tuple[Path, Path, float]:
+         out: Path | None = None, scheduler: Any = None) -> tuple[Path, Path, float]:
     """Tune ``cfg``'s variables; writes the tuned config and the cost history after every
-    iteration, so an interrupted run keeps its best result so far."""
+    iteration, so an interrupted run keeps its best result so far. ``scheduler``: a connected
+    DaskRunner to run the swarm's runs on (closed here)."""
     t = cfg.tune
     method = method or t.method
     keys = list(t.variables)
     lo = [t.variables[k][0] for k in keys]
     hi = [t.variables[k][1] for k in keys]
     rng = np.random.default_rng(t.seed)
-    evaluator = SwarmEvaluator(cfg, t.workers)
+    evaluator = SwarmEvaluator(cfg, t.workers, scheduler=scheduler)
     history: list[float] = []
     paths: tuple[Path, Path] = tuned_paths(config_path, out)
     best_cost = math.inf
@@ -215,6 +223,7 @@ def tune(cfg: Config, config_path: Path, method: str | None = None, quiet: bool 
         best_cost = cost
         paths = write_result(cfg, config_path, keys, list(best), cost, history, method, out)
         how = ("compiled swarm" if evaluator.batched_evaluations == evaluator.evaluations
+               else f"Dask, {scheduler.address}" if scheduler is not None
                else f"{t.workers} process{'es' if t.workers > 1 else ''}")
         bar.set_postfix_str(f"best {cost:.6g} ({how})", refresh=False)
         bar.update(it - bar.n)  # the iteration reached (0 is the initial swarm's best)
