@@ -195,6 +195,36 @@ def tuning_seconds() -> tuple[float, int, int]:
         return time.perf_counter() - t0, cfg.tune.particles, cfg.tune.iterations
 
 
+def scheduler_rates(runs: int, sim_s: float) -> dict[str, float]:
+    """Runs per second of a delay sweep's offline runs (the quadrotor, ``sim_s`` each) over the
+    local process pool of 2 and over a Dask LocalCluster of 2 worker processes (``--scheduler
+    local:2``), each warmed up by one batch first; the cluster's start-up; and Dask's per-task
+    overhead, from no-op tasks (seconds per task, 2 workers)."""
+    from hil_bridge.tools.scheduler import DaskRunner
+    from hil_bridge.tools.sweep import Axis, Runner, SweepSpec, resolve_axes, tasks_of
+    spec = resolve_axes(SweepSpec((str(CONFIG),), (Axis("link.up.delay_s", tuple(
+        0.001 * i for i in range(runs))),), overrides=(f"run.duration_s={sim_s}",)))
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        tasks = tasks_of(spec, Path(tmp))
+        t0 = time.perf_counter()
+        dask = DaskRunner("local:2")
+        out["start_s"] = time.perf_counter() - t0
+        for name, runner in (("pool", Runner(2)), ("dask", dask)):
+            with runner:
+                runner.run(tasks[:2], lambda row: None)
+                t0 = time.perf_counter()
+                runner.run(tasks, lambda row: None)
+                out[name] = len(tasks) / (time.perf_counter() - t0)
+                if name == "dask":
+                    n = 400
+                    dask.map(abs, range(20))
+                    t0 = time.perf_counter()
+                    dask.map(abs, range(n))
+                    out["overhead_s"] = (time.perf_counter() - t0) / n * 2
+    return out
+
+
 def plant_cost_us(n: int) -> float:
     cfg = config.load(CONFIG)
     core = PlantCore(cfg)
@@ -434,6 +464,14 @@ def main(quick: bool = False, only: str | None = None) -> int:
         print(f"   lockstep over {what}: {f[name]:.2f} s ({f_s / f[name]:.2f}x real time; "
               f"{f_s * 20000 / f[name]:.0f} ticks/s against its bare ping-pong's {f[name + '_pingpong']:.0f} "
               "round trips/s)")
+
+    runs, run_s = (6, 0.5) if quick else (30, 5.0)
+    d = scheduler_rates(runs, run_s)
+    print(f"\n7. a {runs}-run delay sweep ({run_s:g} s helix each, offline) over the local pool of 2 "
+          "processes and over a Dask LocalCluster of 2 workers (--scheduler local:2)")
+    print(f"   pool {d['pool']:.2f} runs/s; Dask {d['dask']:.2f} runs/s ({d['dask'] / d['pool']:.2f} of the "
+          f"pool's); per-task overhead {d['overhead_s'] * 1e3:.2f} ms (no-op tasks on 2 workers); "
+          f"the cluster started in {d['start_s']:.1f} s")
 
     startup_rows(3 if quick else 7)
 
