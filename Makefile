@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup run test bench soak lint clean
+.PHONY: setup run test bench soak studies lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -36,6 +36,11 @@ bench: $(STAMP)
 SOAK_S ?= 3600
 soak: $(STAMP)
 	$(BIN)/hil soak configs/quadrotor-pid.toml --duration $(SOAK_S)
+
+## studies: the README's study tables (Studies, Tables): every margin search into runs/studies/, two at
+## a time (an hour or more on 2 CPUs; a search already done is kept), then the tables (runs/studies/tables.md)
+studies: $(STAMP)
+	nice -n 19 $(BIN)/python tools/studies.py --jobs 2
 
 ## lint: ruff and mypy --strict
 lint: $(STAMP)

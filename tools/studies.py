@@ -4,12 +4,13 @@ Runs each margin search of the tables into ``runs/studies/NAME/`` (a search whos
 is there already is not run again: delete the folder to rerun it), a few at a time, then prints
 the two tables as Markdown and writes them to ``runs/studies/tables.md``, with the commands.
 
-    python tools/studies.py [--jobs 2] [--seeds 3] [--only quad|filter]
+    python tools/studies.py [--jobs 2] [--seeds 2] [--only quad|filter]
 
 Quadrotor (the 20 s helix): PID, SMC, SC, SC-PSO, ideal and over the DS1104 bench
-(``configs/quadrotor-pid-ds1104.toml``'s board, chains and link); criterion: the ITAE of x at most
-twice the nominal run's. Filter (1 s): HC, SMC, SC, SC-PSO against the 5 % THD limit, the bench of
-``configs/sapf-sc-ds1104.toml`` for its ADC bits.
+(``configs/quadrotor-pid-ds1104.toml``'s board, chains and link); criterion: the roll command's
+chattering at most ten times the nominal run's (the attitude loops oscillating). Filter (1 s): HC,
+SMC, SC, SC-PSO against the 5 % THD limit, the bench of ``configs/sapf-sc-ds1104.toml`` for its
+ADC bits.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ OUT = Path("runs/studies")
 QUAD = {"PID": "configs/quadrotor-pid.toml", "SMC": "configs/quadrotor-smc.toml",
         "SC": "configs/quadrotor-sc.toml", "SC-PSO": "configs/quadrotor-sc-pso.toml"}
 QUAD_BENCH = "configs/quadrotor-pid-ds1104.toml"
-QUAD_CRITERION = "metrics.x.itae<=2*nominal"
+QUAD_CRITERION = "commands.U2.chattering<=10*nominal"
 FILTER = {"HC": "configs/sapf-hc.toml", "SMC": "configs/sapf-smc.toml", "SC": "configs/sapf-sc.toml",
           "SC-PSO": "configs/sapf-sc-pso.toml"}
 FILTER_BENCH = "configs/sapf-sc-ds1104.toml"
@@ -66,13 +67,13 @@ def jobs(seeds: int, only: str | None) -> dict[str, list[str]]:
                 bench = ["--with-bench", QUAD_BENCH] if setting == "bench" else []
                 common = [cfg, "--criterion", QUAD_CRITERION]
                 out[f"quad-{law}-{setting}-delay"] = [*common, *bench, "--key", "link.up.delay_s",
-                                                      "--range", "0:0.1", "--tol", "0.001", "--linear"]
+                                                      "--range", "0:0.1", "--tol", "0.002", "--linear"]
                 out[f"quad-{law}-{setting}-jitter"] = [*common, *bench, "--key", "link.up.jitter_s",
-                                                       "--range", "0:0.06", "--tol", "0.001", "--linear",
+                                                       "--range", "0:0.06", "--tol", "0.002", "--linear",
                                                        "--seeds", str(seeds)]
                 loss = ["--with-bench", ge_bench] if setting == "bench" else ge_set
-                out[f"quad-{law}-{setting}-loss"] = [*common, *loss, "--key", "link.up.ge_p", "--range", "0:1",
-                                                     "--tol", "0.01", "--seeds", str(seeds)]
+                out[f"quad-{law}-{setting}-loss"] = [*common, *loss, "--key", "link.up.ge_p",
+                                                     "--range", "0:1", "--tol", "0.02", "--seeds", str(seeds)]
                 if setting == "bench":
                     out[f"quad-{law}-bench-bits"] = [*common, "--with-bench", bits_bench, "--key",
                                                      "board.adc_bits", "--range", "1:16"]
@@ -92,9 +93,11 @@ def run(name: str, args: list[str], workers: int) -> str:
         return f"{name}: done before"
     cmd = ["hil", "margin", *args, "--workers", str(workers), "--out", str(folder)]
     (OUT / f"{name}.cmd").write_text(shlex.join(cmd) + "\n")
-    done = subprocess.run([str(Path(sys.executable).parent / "hil"), *cmd[1:]], capture_output=True, text=True)
+    done = subprocess.run([str(Path(sys.executable).parent / "hil"), *cmd[1:]], capture_output=True,
+                          text=True)
     (OUT / f"{name}.log").write_text(done.stdout + done.stderr)
-    return f"{name}: exit {done.returncode}: {done.stdout.strip().splitlines()[0] if done.stdout else done.stderr}"
+    first = done.stdout.strip().splitlines()[0] if done.stdout else done.stderr
+    return f"{name}: exit {done.returncode}: {first}"
 
 
 def tolerated(name: str) -> tuple[str, str]:
@@ -122,8 +125,8 @@ def tolerated(name: str) -> tuple[str, str]:
 
 
 def tables() -> str:
-    lines = ["Quadrotor on the 20 s helix (criterion `metrics.x.itae<=2*nominal`; the linear "
-             "prediction in brackets):", "",
+    lines = ["Quadrotor on the 20 s helix (criterion `commands.U2.chattering<=10*nominal`: the roll "
+             "command's chattering, the attitude loops oscillating; the linear prediction in brackets):", "",
              "| law | setting | delay `link.up.delay_s` | jitter `link.up.jitter_s` (uniform) "
              "| loss `link.up.ge_p` (GE bursts) | ADC bits |", "| --- | --- | --- | --- | --- | --- |"]
     for law in QUAD:
@@ -139,7 +142,8 @@ def tables() -> str:
     lines += ["", "Shunt active filter, 1 s (criterion `power.thd_pct<=5`):", "",
               "| law | delay `link.up.delay_s` (ideal) | ADC bits (DS1104 bench) |", "| --- | --- | --- |"]
     for law in FILTER:
-        lines.append(f"| {law} | {tolerated(f'filter-{law}-delay')[0]} | {tolerated(f'filter-{law}-bits')[0]} |")
+        delay, bits = tolerated(f"filter-{law}-delay")[0], tolerated(f"filter-{law}-bits")[0]
+        lines.append(f"| {law} | {delay} | {bits} |")
     return "\n".join(lines)
 
 
@@ -147,14 +151,15 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--jobs", type=int, default=2, help="searches at once (default 2)")
     p.add_argument("--workers", type=int, default=1, help="runs at once in each search (default 1)")
-    p.add_argument("--seeds", type=int, default=3, help="seeds of the jitter and loss searches")
+    p.add_argument("--seeds", type=int, default=2, help="seeds of the jitter and loss searches")
     p.add_argument("--only", choices=("quad", "filter"))
     p.add_argument("--tables", action="store_true", help="only print the tables of the searches done")
     args = p.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     if not args.tables:
         order = ("delay", "bits", "jitter", "loss")  # the cheap searches first
-        todo = dict(sorted(jobs(args.seeds, args.only).items(), key=lambda kv: order.index(kv[0].split("-")[-1])))
+        todo = dict(sorted(jobs(args.seeds, args.only).items(),
+                           key=lambda kv: order.index(kv[0].split("-")[-1])))
         with ThreadPoolExecutor(args.jobs) as pool:
             for line in pool.map(lambda kv: run(kv[0], kv[1], args.workers), todo.items()):
                 print(line, flush=True)
