@@ -33,6 +33,10 @@ QUAD = {"PID": "configs/quadrotor-pid.toml", "SMC": "configs/quadrotor-smc.toml"
         "SC": "configs/quadrotor-sc.toml", "SC-PSO": "configs/quadrotor-sc-pso.toml"}
 QUAD_BENCH = "configs/quadrotor-pid-ds1104.toml"
 QUAD_CRITERION = "commands.U2.chattering<=10*nominal"
+QUAD_TRACKING_CRITERION = "metrics.x.max_abs_error<=2*nominal"
+"""For jitter, loss and ADC bits, tracking: the command's chattering counts the jitter's own noise
+(it fails at any jitter where the nominal command is quiet), and a held or coarsely quantised
+measurement makes the command chatter less, not more."""
 FILTER = {"HC": "configs/sapf-hc.toml", "SMC": "configs/sapf-smc.toml", "SC": "configs/sapf-sc.toml",
           "SC-PSO": "configs/sapf-sc-pso.toml"}
 FILTER_BENCH = "configs/sapf-sc-ds1104.toml"
@@ -65,9 +69,10 @@ def jobs(seeds: int, only: str | None) -> dict[str, list[str]]:
         for law, cfg in QUAD.items():
             for setting in ("ideal", "bench"):
                 bench = ["--with-bench", QUAD_BENCH] if setting == "bench" else []
-                common = [cfg, "--criterion", QUAD_CRITERION]
-                out[f"quad-{law}-{setting}-delay"] = [*common, *bench, "--key", "link.up.delay_s",
-                                                      "--range", "0:0.1", "--tol", "0.002", "--linear"]
+                out[f"quad-{law}-{setting}-delay"] = [cfg, "--criterion", QUAD_CRITERION, *bench, "--key",
+                                                      "link.up.delay_s", "--range", "0:0.1", "--tol", "0.002",
+                                                      "--linear"]
+                common = [cfg, "--criterion", QUAD_TRACKING_CRITERION]
                 out[f"quad-{law}-{setting}-jitter"] = [*common, *bench, "--key", "link.up.jitter_s",
                                                        "--range", "0:0.06", "--tol", "0.002", "--linear",
                                                        "--seeds", str(seeds)]
@@ -125,8 +130,9 @@ def tolerated(name: str) -> tuple[str, str]:
 
 
 def tables() -> str:
-    lines = ["Quadrotor on the 20 s helix (criterion `commands.U2.chattering<=10*nominal`: the roll "
-             "command's chattering, the attitude loops oscillating; the linear prediction in brackets):", "",
+    lines = ["Quadrotor on the 20 s helix (criterion: for the delay `commands.U2.chattering<=10*nominal`, "
+             "the attitude loops oscillating; for jitter, loss and ADC bits "
+             "`metrics.x.max_abs_error<=2*nominal`; the linear prediction in brackets):", "",
              "| law | setting | delay `link.up.delay_s` | jitter `link.up.jitter_s` (uniform) "
              "| loss `link.up.ge_p` (GE bursts) | ADC bits |", "| --- | --- | --- | --- | --- | --- |"]
     for law in QUAD:
@@ -153,12 +159,14 @@ def main() -> int:
     p.add_argument("--workers", type=int, default=1, help="runs at once in each search (default 1)")
     p.add_argument("--seeds", type=int, default=2, help="seeds of the jitter and loss searches")
     p.add_argument("--only", choices=("quad", "filter"))
+    p.add_argument("--kinds", default="delay,bits,jitter,loss", help="the columns to run (default all)")
     p.add_argument("--tables", action="store_true", help="only print the tables of the searches done")
     args = p.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     if not args.tables:
         order = ("delay", "bits", "jitter", "loss")  # the cheap searches first
-        todo = dict(sorted(jobs(args.seeds, args.only).items(),
+        todo = dict(sorted(((k, v) for k, v in jobs(args.seeds, args.only).items()
+                            if k.split("-")[-1] in args.kinds.split(",")),
                            key=lambda kv: order.index(kv[0].split("-")[-1])))
         with ThreadPoolExecutor(args.jobs) as pool:
             for line in pool.map(lambda kv: run(kv[0], kv[1], args.workers), todo.items()):
