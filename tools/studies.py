@@ -41,9 +41,11 @@ FILTER = {"HC": "configs/sapf-hc.toml", "SMC": "configs/sapf-smc.toml", "SC": "c
           "SC-PSO": "configs/sapf-sc-pso.toml"}
 FILTER_BENCH = "configs/sapf-sc-ds1104.toml"
 FILTER_CRITERION = "power.thd_pct<=5"
-GE = {"loss": "gilbert-elliott", "ge_r": 0.25, "ge_loss_bad": 1.0}
-"""Bursts of lost measurements: a bad state entered with probability ge_p per frame (the key
-searched), left with ge_r = 0.25 (4 frames on average), every frame lost in it."""
+GE = {"loss": "gilbert-elliott", "ge_p": 0.01, "ge_r": 1.0, "ge_loss_bad": 1.0}
+"""Bursts of lost measurements: a bad state entered with probability ge_p = 0.01 per frame, left
+with probability ge_r (the key searched, downwards: a burst lasts 1/ge_r frames on average, 1 ms
+each at 1 kHz), every frame lost in it. ge_p searched with short bursts (ge_r 0.25) found no
+margin: even at ge_p = 1 (80 % lost, in bursts of 4 ms) every law held x within twice its error."""
 
 
 def derived_bench(src: str, name: str, link_up: dict[str, Any] | None = None,
@@ -77,8 +79,9 @@ def jobs(seeds: int, only: str | None) -> dict[str, list[str]]:
                                                        "--range", "0:0.06", "--tol", "0.002", "--linear",
                                                        "--seeds", str(seeds)]
                 loss = ["--with-bench", ge_bench] if setting == "bench" else ge_set
-                out[f"quad-{law}-{setting}-loss"] = [*common, *loss, "--key", "link.up.ge_p",
-                                                     "--range", "0:1", "--tol", "0.02", "--seeds", str(seeds)]
+                out[f"quad-{law}-{setting}-loss"] = [*common, *loss, "--key", "link.up.ge_r",
+                                                     "--range", "0.005:1", "--tol", "0.005",
+                                                     "--seeds", str(seeds)]
                 if setting == "bench":
                     out[f"quad-{law}-bench-bits"] = [*common, "--with-bench", bits_bench, "--key",
                                                      "board.adc_bits", "--range", "1:16"]
@@ -120,6 +123,9 @@ def tolerated(name: str) -> tuple[str, str]:
     bound = ">= " if r.get("high") else "<= "
     v = side["margin"] * scale
     text = f"{v:.4g}{unit}" if side["within_range"] else f"{bound}{v:.4g}{unit}"
+    if s["key"].endswith(".ge_r"):  # as the mean burst it tolerates, in ticks (ms at 1 kHz)
+        burst = f"{1 / side['margin']:.3g} ms" if side["margin"] > 0 else "any"
+        text = f"{burst} (ge_r {side['margin']:.3g})" if side["within_range"] else f">= {burst}"
     if s["key"] == "board.adc_bits":
         text = f"{side['margin']}" if side["within_range"] else f"<= {side['margin']}"
     linear = r.get("linear")
@@ -134,7 +140,8 @@ def tables() -> str:
              "the attitude loops oscillating; for jitter, loss and ADC bits "
              "`metrics.x.max_abs_error<=2*nominal`; the linear prediction in brackets):", "",
              "| law | setting | delay `link.up.delay_s` | jitter `link.up.jitter_s` (uniform) "
-             "| loss `link.up.ge_p` (GE bursts) | ADC bits |", "| --- | --- | --- | --- | --- | --- |"]
+             "| loss: longest mean burst (GE, `link.up.ge_r`) "
+             "| ADC bits |", "| --- | --- | --- | --- | --- | --- |"]
     for law in QUAD:
         for setting in ("ideal", "bench"):
             cells = []
