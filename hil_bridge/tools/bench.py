@@ -465,20 +465,20 @@ def main(quick: bool = False, only: str | None = None) -> int:
               f"{f_s * 20000 / f[name]:.0f} ticks/s against its bare ping-pong's {f[name + '_pingpong']:.0f} "
               "round trips/s)")
 
-    runs, run_s = (6, 0.5) if quick else (30, 5.0)
-    d = scheduler_rates(runs, run_s)
-    print(f"\n7. a {runs}-run delay sweep ({run_s:g} s helix each, offline) over the local pool of 2 "
-          "processes and over a Dask LocalCluster of 2 workers (--scheduler local:2)")
-    print(f"   pool {d['pool']:.2f} runs/s; Dask {d['dask']:.2f} runs/s ({d['dask'] / d['pool']:.2f} of the "
-          f"pool's); per-task overhead {d['overhead_s'] * 1e3:.2f} ms (no-op tasks on 2 workers); "
-          f"the cluster started in {d['start_s']:.1f} s")
-
     startup_rows(3 if quick else 7)
 
     from hil_bridge.tools.px4_bench import px4_rows
     print("\n8. PX4 SITL in lockstep against our plant, against a minimal simulator (no physics), same run")
     for line in px4_rows(os.environ.get("PX4_SITL_DIR"), quick):
         print(line)
+
+    runs, run_s = (6, 0.5) if quick else (30, 5.0)
+    d = scheduler_rates(runs, run_s)
+    print(f"\n9. a {runs}-run delay sweep ({run_s:g} s helix each, offline) over the local pool of 2 "
+          "processes and over a Dask LocalCluster of 2 workers (--scheduler local:2)")
+    print(f"   pool {d['pool']:.2f} runs/s; Dask {d['dask']:.2f} runs/s ({d['dask'] / d['pool']:.2f} of the "
+          f"pool's); per-task overhead {d['overhead_s'] * 1e3:.2f} ms (no-op tasks on 2 workers); "
+          f"the cluster started in {d['start_s']:.1f} s")
     return 0
 
 
