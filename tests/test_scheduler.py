@@ -10,6 +10,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import psutil
 import pytest
@@ -37,11 +38,27 @@ def sweep_csv(out: Path, capsys: pytest.CaptureFixture[str], *extra: str) -> str
     return (out / "sweep.csv").read_text()
 
 
+def spy(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The number of tasks each DaskRunner.run was given: proof that the cluster ran them."""
+    given: list[int] = []
+    run = sch.DaskRunner.run
+
+    def counted(self: sch.DaskRunner, tasks: Any, on_row: Any) -> None:
+        given.append(len(tasks))
+        run(self, tasks, on_row)
+
+    monkeypatch.setattr(sch.DaskRunner, "run", counted)
+    return given
+
+
 def test_a_local_cluster_of_two_workers_gives_the_pools_sweep_csv_and_leaves_no_process(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
     before = children()
+    given = spy(monkeypatch)
     pool = sweep_csv(tmp_path / "pool", capsys, "--workers", "2")
+    assert given == []
     dask = sweep_csv(tmp_path / "dask", capsys, "--scheduler", "local:2")
+    assert given == [8]
     assert dask == pool
     rows = pool.splitlines()
     assert len(rows) == 1 + 8
@@ -89,9 +106,12 @@ def dask_cluster(tmp_path: Path) -> Iterator[str]:
 
 
 def test_a_scheduler_and_a_worker_started_apart_give_the_same_rows(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str], dask_cluster: str) -> None:
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], dask_cluster: str,
+        monkeypatch: pytest.MonkeyPatch) -> None:
     pool = sweep_csv(tmp_path / "pool", capsys, "--workers", "2")
+    given = spy(monkeypatch)
     assert sweep_csv(tmp_path / "dask", capsys, "--scheduler", dask_cluster) == pool
+    assert given == [8]
     # a tuning swarm's costs too: one task per particle's run
     cfg = config.load(QUAD, ["run.duration_s=1.0", "tune.particles=3", "tune.iterations=1",
                              'tune.variables={"controller.params.z.kp" = [1.0, 6.0]}'])
