@@ -118,9 +118,20 @@ class Link:
             raise PeerLost(f"the {self.peer_role} {what} for {self.cfg.timeout_s:g} s")
 
     def send(self, tick: int, due: int, values: list[float], echo_ns: int = 0) -> int:
-        """Send one data frame; returns its send time (monotonic ns)."""
+        """Send one data frame; returns its send time (monotonic ns). The usual case, a peer that
+        takes the frame at once, costs one transport call and one clock reading; anything else
+        goes the way of :meth:`_send`."""
         now = time.monotonic_ns()
-        self._send(self.tx.encode(tick, due, now, echo_ns, values), wait=not self.realtime)
+        payload = self.tx.encode(tick, due, now, echo_ns, values)
+        wait = not self.realtime
+        try:
+            taken = self.transport.send(payload, wait)
+        except PeerGone as gone:
+            raise self._gone(gone) from None
+        if taken:
+            self.last_tx_ns = now
+        else:
+            self._send(payload, wait)
         return now
 
     def send_control(self, kind: str, wait: bool = False, **fields: Any) -> None:
@@ -143,7 +154,10 @@ class Link:
 
     def receive(self, deadline_ns: int | None = None) -> Frame | dict[str, Any] | None:
         """The next usable message from the peer, or None if the wait slice ended first."""
-        got = self._recv_raw(deadline_ns)
+        try:
+            got = self.transport.recv(deadline_ns)  # _recv_raw, one call less on every message
+        except PeerGone as gone:
+            raise self._gone(gone) from None
         if got is None:
             return None
         ident, payload = got
@@ -195,26 +209,25 @@ class Link:
         A controller learns here that the plant has ended the run (:class:`PeerCompleted`); the
         ticks from ``tick`` to the end, never answered, count as ``skipped`` too.
         """
+        receive = self.receive
         try:
-            return self._wait_data(tick, deadline_ns, newest)
+            while True:
+                msg = receive(deadline_ns)
+                if isinstance(msg, Frame):
+                    if msg.tick == tick and not newest:
+                        return msg
+                    if newest and msg.tick >= tick:
+                        return self._newest(msg, tick)
+                    self.counters["stale" if msg.tick < tick else "early"] += 1
+                elif msg is None:
+                    self._idle()
+                    if deadline_ns is not None and time.monotonic_ns() >= deadline_ns:
+                        return None
+                else:
+                    self._control(msg)
         except PeerCompleted as end:
             self.counters["skipped"] += max(0, end.ticks - tick)
             raise
-
-    def _wait_data(self, tick: int, deadline_ns: int | None, newest: bool) -> Frame | None:
-        while True:
-            msg = self.receive(deadline_ns)
-            if msg is None:
-                self._idle()
-                if deadline_ns is not None and time.monotonic_ns() >= deadline_ns:
-                    return None
-                continue
-            if isinstance(msg, dict):
-                self._control(msg)
-                continue
-            if msg.tick == tick or (newest and msg.tick > tick):
-                return self._newest(msg, tick) if newest else msg
-            self.counters["stale" if msg.tick < tick else "early"] += 1
 
     def _newest(self, frame: Frame, tick: int) -> Frame:
         """``frame``, or the newest data frame already waiting behind it."""

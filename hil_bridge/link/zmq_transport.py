@@ -25,6 +25,12 @@ can claim. Messages between the codec's ``MAX_FRAME_BYTES`` and this are read an
 ``oversize``; a sender of anything larger has its connection cut by libzmq, which the plant
 counts ``disconnected`` (a socket monitor's disconnect events)."""
 
+_SEND, _RECV, _GET = zmq.backend.Socket.send, zmq.backend.Socket.recv, zmq.backend.Socket.get
+"""pyzmq's compiled socket methods, called as functions on the tick path (its Python ``Socket``
+subclass wraps ``send`` in a Python method with keyword arguments)."""
+_SNDMORE, _NOBLOCK, _RCVMORE = int(zmq.SNDMORE), int(zmq.NOBLOCK), int(zmq.RCVMORE)
+"""The flags as plain ints: or-ing pyzmq's enum members builds a new enum member each time."""
+
 
 class ZmqTransport:
     """A ROUTER (the plant) or a DEALER (the controller), every wait one slice at most."""
@@ -71,13 +77,15 @@ class ZmqTransport:
 
     def send(self, payload: bytes, block: bool) -> bool:
         sock, peer = self.sock, self.peer
-        flags = 0 if block else zmq.NOBLOCK
+        flags = 0 if block else _NOBLOCK
         try:
-            # Plain send with SNDMORE: pyzmq's *_multipart helpers cost ~4 us more per message.
-            # A ROUTER takes or refuses a message at its first part, so nothing half-sent stays.
+            # Plain sends with SNDMORE, straight to pyzmq's compiled method: its *_multipart
+            # helpers cost ~4 us more per message, and even its Python-level send() and the
+            # flags' enum arithmetic show in a lockstep tick. A ROUTER takes or refuses a message
+            # at its first part, so nothing half-sent stays.
             if peer is not None:
-                sock.send(peer, zmq.SNDMORE | flags)
-            sock.send(payload, flags)
+                _SEND(sock, peer, _SNDMORE | flags)
+            _SEND(sock, payload, flags)
         except zmq.Again:
             return False
         except zmq.ZMQError as exc:
@@ -106,18 +114,18 @@ class ZmqTransport:
                     return None
                 select.select([self._fd], [], [], min(remaining, WAIT_SLICE_S))
         try:
-            first = sock.recv()
+            # A ROUTER delivers the sender's identity, then its parts. The last part is taken as
+            # a zmq.Frame for its ``more`` flag: cheaper than a getsockopt(RCVMORE), which pyzmq
+            # maps through an enum lookup in Python on every call.
+            ident = _RECV(sock) if self.role == "plant" else b""
+            part: zmq.Frame = _RECV(sock, 0, False)
         except zmq.Again:
             return None
-        if self.role == "plant":  # a ROUTER delivers the sender's identity, then its parts
-            ident, payload = first, sock.recv()
-        else:
-            ident, payload = b"", first
-        if sock.rcvmore:  # our peers send one part; anything else is someone else's protocol
-            while sock.rcvmore:
-                sock.recv()
+        if part.more:  # our peers send one part; anything else is someone else's protocol
+            while _GET(sock, _RCVMORE):
+                _RECV(sock)
             return ident, b""
-        return ident, payload
+        return ident, part.bytes
 
     def connected(self) -> bool:
         return self.peer is not None or self.role == "controller"
