@@ -43,6 +43,11 @@ class UnixTransport:
         self.listener: socket.socket | None = None
         self.conns: dict[bytes, socket.socket] = {}
         """Open connections by identity (the plant's accepted ones; the controller's one, b"")."""
+        self._poller = select.poll()
+        """What a lockstep receive waits on: the connections and the listener, registered as they
+        come and go (one poll call, not a select over lists built on every receive)."""
+        self._by_fd: dict[int, tuple[bytes, socket.socket]] = {}
+        self._slice_ms = max(1, -(-slice_ns // 1_000_000))
         if role == "plant":
             ensure_endpoint_free(endpoint)
             listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -57,6 +62,21 @@ class UnixTransport:
                 raise EndpointError(f"cannot bind {endpoint}: {exc.strerror}") from None
             listener.setblocking(False)
             self.listener = listener
+            self._poller.register(listener, select.POLLIN)
+
+    def _add(self, ident: bytes, conn: socket.socket) -> None:
+        conn.setblocking(False)
+        self.conns[ident] = conn
+        self._by_fd[conn.fileno()] = (ident, conn)
+        self._poller.register(conn, select.POLLIN)
+
+    def _forget(self, ident: bytes) -> None:
+        conn = self.conns.pop(ident)
+        fd = conn.fileno()
+        if fd >= 0:
+            self._poller.unregister(fd)
+            del self._by_fd[fd]
+        conn.close()
 
     def _connection(self, connect: bool = True) -> socket.socket | None:
         """The socket to the peer (the controller connects on first use, while the path exists)."""
@@ -75,8 +95,7 @@ class UnixTransport:
                 conn.close()
                 raise EndpointError(f"the plant listening on {self.path} runs as uid {uid}, not as this "
                                     f"user (uid {os.getuid()}): refused")
-            conn.setblocking(False)
-            self.conns[b""] = conn
+            self._add(b"", conn)
         return conn
 
     def _accept(self, listener: socket.socket) -> None:
@@ -87,23 +106,28 @@ class UnixTransport:
                 self.counters["other_uid"] += 1
                 conn.close()
                 return
-            conn.setblocking(False)
-            self.conns[str(conn.fileno()).encode()] = conn
+            self._add(str(conn.fileno()).encode(), conn)
 
     def send(self, payload: bytes, block: bool) -> bool:
         conn = self._connection()
         if conn is None:
             raise PeerGone(CLOSED)  # the plant's peer connection was closed, and forgotten
-        for attempt in range(2 if block else 1):
-            try:
-                conn.send(payload)
-                return True
-            except BlockingIOError:
-                if block and attempt == 0:
-                    select.select([], [conn], [], WAIT_SLICE_S)
-            except OSError as exc:
-                raise PeerGone(f"its connection closed ({exc.strerror})") from None
-        return False
+        try:
+            conn.send(payload)
+            return True
+        except BlockingIOError:
+            if not block:
+                return False
+        except OSError as exc:
+            raise PeerGone(f"its connection closed ({exc.strerror})") from None
+        select.select([], [conn], [], WAIT_SLICE_S)  # the peer's buffer is full: one slice
+        try:
+            conn.send(payload)
+            return True
+        except BlockingIOError:
+            return False
+        except OSError as exc:
+            raise PeerGone(f"its connection closed ({exc.strerror})") from None
 
     def answer(self, ident: bytes, payload: bytes) -> bool:
         conn = self._connection() if self.role == "controller" else self.conns.get(ident)
@@ -132,20 +156,28 @@ class UnixTransport:
                 except BlockingIOError:
                     if time.monotonic_ns() >= end:
                         return None
+        listener = self.listener
         while True:
-            remaining = max(0.0, (end - time.monotonic_ns()) / NS_PER_S)
-            waiting = list(self.conns.values()) + ([self.listener] if self.listener is not None else [])
-            ready, _, _ = select.select(waiting, [], [], remaining)
-            for sock in ready:
-                if sock is self.listener:
-                    self._accept(sock)
+            if deadline_ns is None:  # lockstep: a wait slice, to the millisecond
+                ready = self._poller.poll(self._slice_ms)
+            else:  # a real-time deadline, to the microsecond
+                remaining = max(0.0, (end - time.monotonic_ns()) / NS_PER_S)
+                fds = [c.fileno() for c in self.conns.values()]
+                if listener is not None:
+                    fds.append(listener.fileno())
+                ready = [(fd, 0) for fd in select.select(fds, [], [], remaining)[0]]
+            for fd, _ in ready:
+                if listener is not None and fd == listener.fileno():
+                    self._accept(listener)
                     continue
-                ident = next(i for i, c in self.conns.items() if c is sock)
+                known = self._by_fd.get(fd)
+                if known is None:  # closed and forgotten earlier in this round
+                    continue
                 with contextlib.suppress(BlockingIOError):
-                    got = self._take(ident, sock)
+                    got = self._take(*known)
                     if got is not None:
                         return got
-            if time.monotonic_ns() >= end:
+            if deadline_ns is None or time.monotonic_ns() >= end:
                 return None
 
     def _take(self, ident: bytes, sock: socket.socket) -> tuple[bytes, bytes] | None:
@@ -156,8 +188,7 @@ class UnixTransport:
             payload = b""
         if payload or not _hung_up(sock):
             return ident, payload  # an empty message (not the end of the connection): undecodable
-        sock.close()
-        del self.conns[ident]
+        self._forget(ident)
         if self.role == "controller" or ident == self.peer:
             raise PeerGone(CLOSED)
         return None
@@ -169,10 +200,10 @@ class UnixTransport:
         return 0  # a closed connection is seen when it is read (the peer's: PeerGone at once)
 
     def close(self, linger_ms: int) -> None:
-        for conn in self.conns.values():
-            conn.close()
-        self.conns.clear()
+        for ident in list(self.conns):
+            self._forget(ident)
         if self.listener is not None:
+            self._poller.unregister(self.listener)
             self.listener.close()
             self.listener = None
             with contextlib.suppress(OSError):
