@@ -3,7 +3,9 @@ the unix transport's packet socket)."""
 
 from __future__ import annotations
 
+import socket
 import threading
+import time
 import uuid
 from typing import Any
 
@@ -14,6 +16,7 @@ from hil_bridge import config
 from hil_bridge.core.signals import SignalTable
 from hil_bridge.link.base import HandshakeError, PeerLost
 from hil_bridge.link.session import Link, open_link
+from hil_bridge.link.unix_transport import UnixTransport
 
 Y = SignalTable.of(("a", "m"), ("b", "m/s"))
 U = SignalTable.of(("f", "N"))
@@ -110,3 +113,36 @@ def test_a_mismatched_config_is_named_at_both_ends(transport: str) -> None:
     with pytest.raises(HandshakeError, match=r"run\.seed is 2 here but 1 at the peer|refused"):
         pair(transport, connect_timeout_s=1.0, plant_config={"run": {"seed": 1}},
              controller_config={"run": {"seed": 2}}, controller_hash="other")
+
+
+def test_unix_connections_that_come_and_go_mid_run_are_read_and_forgotten() -> None:
+    """The unix transport waits on the connections it has registered: one that closes is
+    forgotten (a new one may get its descriptor number), and each newcomer's message is still
+    read and counted while the peer's frames pass."""
+    plant, ctrl = pair("unix")
+    path = plant.endpoint[len("unix://"):]
+    try:
+        for k in range(6):
+            stray = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            stray.connect(path)
+            stray.send(b"\xc1 not msgpack")
+            if k % 2:
+                stray.close()  # gone before the plant reads it
+            plant.send(k, k, [1.0, 2.0])
+            frame = ctrl.wait_data(k)
+            assert frame is not None
+            ctrl.send(k, frame.due, [3.0], echo_ns=frame.send_ns)
+            back = plant.wait_data(k)
+            assert back is not None and back.values == (3.0,)
+            if not k % 2:
+                stray.close()
+        transport = plant.transport
+        assert isinstance(transport, UnixTransport)
+        deadline = time.monotonic() + 5
+        while (len(transport.conns) > 1 or plant.counters["undecodable"] < 6) and time.monotonic() < deadline:
+            plant.receive(time.monotonic_ns() + 10_000_000)  # what the strays left: messages, hang-ups
+        assert plant.counters["undecodable"] == 6, plant.counters
+        assert list(transport.conns) == [plant.peer]  # every stray forgotten once read and closed
+    finally:
+        plant.close()
+        ctrl.close()

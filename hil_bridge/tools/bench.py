@@ -20,6 +20,7 @@ import numpy as np
 import zmq
 
 from hil_bridge import config
+from hil_bridge.core.records import load_record
 from hil_bridge.link.codec import Codec
 from hil_bridge.run.cores import PlantCore
 from hil_bridge.run.launcher import launch
@@ -27,22 +28,37 @@ from hil_bridge.run.launcher import launch
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "quadrotor-pid.toml"
 
 
+Y_N, U_N = 12, 4
+"""The quadrotor's frames: 12 measurements up, 4 commands down."""
+
+
+def _answer(codec_y: Codec, codec_u: Codec, raw: bytes) -> bytes:
+    """What the controller's side of a bare exchange does: unpack the measurement frame, pack a
+    command frame that echoes its send time (no law, no records)."""
+    f = codec_y.decode(raw)
+    assert not isinstance(f, dict)
+    return codec_u.encode(f.tick, f.due, time.monotonic_ns(), f.send_ns, [0.5] * U_N)
+
+
 def _pong(endpoint: str, cpu: int, n: int) -> None:
-    """The far end of the ping-pong: echo ``n + 1`` messages, then exit."""
+    """The far end of the ping-pong: answer ``n + 1`` frames, then exit."""
     if cpu >= 0:
         os.sched_setaffinity(0, {cpu})
     ctx = zmq.Context()
     s = ctx.socket(zmq.ROUTER)
     s.bind(endpoint)
+    cy, cu = Codec(Y_N), Codec(U_N)
     for _ in range(n + 1):
-        ident, msg = s.recv_multipart()
-        s.send_multipart((ident, msg))
+        ident, msg = s.recv(), s.recv()
+        s.send(ident, zmq.SNDMORE)
+        s.send(_answer(cy, cu, msg))
     s.close(linger=1000)
     ctx.term()
 
 
 def pingpong(cpu_a: int, cpu_b: int, n: int) -> float:
-    """Round trips per second of a bare DEALER/ROUTER exchange of one measurement-sized frame."""
+    """Round trips per second of a bare DEALER/ROUTER exchange of the loop's frames, each packed
+    and unpacked with the loop's codec on both sides (what a tick cannot do without)."""
     endpoint = f"ipc://{tempfile.gettempdir()}/hil-bench-{os.getpid()}.sock"
     server = subprocess.Popen([sys.executable, "-m", "hil_bridge.tools.bench", "--pong", endpoint,
                                str(cpu_b), str(n)])
@@ -52,13 +68,13 @@ def pingpong(cpu_a: int, cpu_b: int, n: int) -> float:
         ctx = zmq.Context()
         s = ctx.socket(zmq.DEALER)
         s.connect(endpoint)
-        frame = Codec(12).encode(1, 1, time.monotonic_ns(), 0, [0.0] * 12)
-        s.send(frame)
+        cy, cu, y = Codec(Y_N), Codec(U_N), [0.1] * Y_N
+        s.send(cy.encode(0, 0, time.monotonic_ns(), 0, y))
         s.recv()
         t0 = time.perf_counter()
-        for _ in range(n):
-            s.send(frame)
-            s.recv()
+        for k in range(n):
+            s.send(cy.encode(k, k, time.monotonic_ns(), 0, y))
+            cu.decode(s.recv())
         rate = n / (time.perf_counter() - t0)
         s.close(linger=0)
         ctx.term()
@@ -79,17 +95,19 @@ def _recv(sock: socket.socket, busy: bool) -> bytes:
 
 
 def _unix_pong(path: str, cpu: int, n: int, busy: bool) -> None:
-    """The far end of the Unix-socket ping-pong: echo ``n + 1`` messages, then exit."""
+    """The far end of the Unix-socket ping-pong: answer ``n + 1`` frames, then exit."""
     os.sched_setaffinity(0, {cpu})
+    cy, cu = Codec(Y_N), Codec(U_N)
     with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as s:
         s.connect(path)
         for _ in range(n + 1):
-            s.send(_recv(s, busy))
+            s.send(_answer(cy, cu, _recv(s, busy)))
 
 
 def unix_pingpong(cpu_a: int, cpu_b: int, n: int, busy: bool) -> float:
-    """Round trips per second of a bare exchange of one measurement-sized frame over the unix
-    transport's socket (blocking, or spinning as ``link.busy_poll`` does)."""
+    """Round trips per second of a bare exchange of the loop's frames over the unix transport's
+    socket (blocking, or spinning as ``link.busy_poll`` does), packed and unpacked as in
+    :func:`pingpong`."""
     path = f"{tempfile.gettempdir()}/hil-bench-{os.getpid()}.unix"
     old = os.sched_getaffinity(0)
     with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as listener:
@@ -100,14 +118,14 @@ def unix_pingpong(cpu_a: int, cpu_b: int, n: int, busy: bool) -> float:
         try:
             conn, _ = listener.accept()
             os.sched_setaffinity(0, {cpu_a})
-            frame = Codec(12).encode(1, 1, time.monotonic_ns(), 0, [0.0] * 12)
+            cy, cu, y = Codec(Y_N), Codec(U_N), [0.1] * Y_N
             with conn:
-                conn.send(frame)
+                conn.send(cy.encode(0, 0, time.monotonic_ns(), 0, y))
                 _recv(conn, busy)
                 t0 = time.perf_counter()
-                for _ in range(n):
-                    conn.send(frame)
-                    _recv(conn, busy)
+                for k in range(n):
+                    conn.send(cy.encode(k, k, time.monotonic_ns(), 0, y))
+                    cu.decode(_recv(conn, busy))
                 rate = n / (time.perf_counter() - t0)
         finally:
             os.sched_setaffinity(0, old)
@@ -124,9 +142,34 @@ def loop_run(overrides: list[str], mode: str = "lockstep", allow_fail: bool = Fa
     with tempfile.TemporaryDirectory() as tmp:
         code = launch(cfg, Path(tmp), verbose=False)
         summary: dict[str, object] = json.loads((Path(tmp) / "summary.json").read_text())
+        if code == 0:
+            summary["per_tick"] = tick_shares(Path(tmp), float(summary["wall_s"]))  # type: ignore[arg-type]
     if code != 0 and not allow_fail:
         raise RuntimeError(f"benchmark run failed: {summary['exit']}")
     return summary
+
+
+def tick_shares(run_dir: Path, wall_s: float) -> dict[str, float]:
+    """Where a lockstep tick's time went, in mean microseconds per tick, from what the nodes
+    record anyway (no timing of its own on the tick path): ``tick`` (wall time / ticks) =
+    ``plant`` (its model, board and record: the tick less its round trip) + ``controller`` (its
+    law and board, the record's ``compute_ns``) + ``link`` (the rest of the round trip: both
+    ends' link calls, the transport, and the waits for the peer's CPU)."""
+    plant, ctrl = load_record(run_dir / "plant"), load_record(run_dir / "controller")
+    rtt = plant["rtt_ns"]
+    rtt = rtt[rtt >= 0]
+    tick = wall_s / max(1, len(plant)) * 1e6
+    rtt_us, compute_us = float(rtt.mean()) / 1e3, float(ctrl["compute_ns"].mean()) / 1e3
+    return {"tick": tick, "plant": tick - rtt_us, "controller": compute_us, "link": rtt_us - compute_us}
+
+
+def shares_line(shares: dict[str, float], bare_per_s: float) -> str:
+    """One row's :func:`tick_shares`, the link's share against the bare exchange's round trip
+    (the transport and the two codecs alone, measured in the same run)."""
+    bare = 1e6 / bare_per_s
+    return (f"per tick {shares['tick']:.1f} us = plant {shares['plant']:.1f} + controller "
+            f"{shares['controller']:.1f} + link {shares['link']:.1f} (the bare round trip {bare:.1f}, "
+            f"the link's own calls and waits {shares['link'] - bare:+.1f})")
 
 
 def fifo_allowed() -> bool:
@@ -202,6 +245,41 @@ def plant_cost_us(n: int) -> float:
     return timeit.timeit(lambda: core.model.advance(x, u, 3), number=n) / n / cfg.substeps * 1e6
 
 
+LOCKSTEP_GOAL = 0.5
+"""Issue 17: the lockstep loop at half its bare exchange's rate at least (ZeroMQ and the blocking
+unix socket, both nodes on one CPU), and the filter over the busy-polling unix socket at 1.5x
+real time (:data:`FILTER_GOAL`)."""
+FILTER_GOAL = 1.5
+
+
+def lockstep_rows(n_pp: int, sim_s: float, same: int, other: int) -> None:
+    """Section 1: the quadrotor's lockstep loop against a bare exchange of its frames over the same
+    transport and placement, each row right after its bare exchange; then where a tick went."""
+    print("\n1. lockstep loop (quadrotor + PID + records) against a bare ping-pong of its frames (packed and "
+          "unpacked), same transport and placement, same run")
+    print(f"   {'transport':<24}{'ping-pong /s':>14}{'loop ticks /s':>15}{'ratio':>8}{'x real time':>13}")
+    unix = ['link.transport="unix"']
+    rows: list[tuple[str, list[str], bool, int]] = [
+        ("zmq same-cpu", ['run.placement="same-cpu"'], False, same),
+        ("zmq split", ['run.placement="split"'], False, other),
+        ("unix blocking same-cpu", [*unix, 'run.placement="same-cpu"'], False, same),
+        ("unix busy-poll split", [*unix, "link.busy_poll=true", 'run.placement="split"'], True, other)]
+    for name, overrides, busy, cpu_a in rows:
+        if cpu_a == same and "split" in name:
+            continue  # one CPU: no split rows
+        unix_row = name.startswith("unix")
+        pp = unix_pingpong(cpu_a, same, n_pp, busy) if unix_row else pingpong(cpu_a, same, n_pp)
+        s = loop_run([f"run.duration_s={sim_s}", *overrides])
+        ticks_s = float(s["ticks"]) / float(s["wall_s"])  # type: ignore[arg-type]
+        goal = ""
+        if name in ("zmq same-cpu", "unix blocking same-cpu"):
+            goal = f"  goal >= {LOCKSTEP_GOAL:g}: {'met' if ticks_s / pp >= LOCKSTEP_GOAL else 'NOT MET'}"
+        print(f"   {name:<24}{pp:>14.0f}{ticks_s:>15.0f}{ticks_s / pp:>8.2f}{ticks_s / 1000:>13.1f}{goal}")
+        shares = s["per_tick"]
+        assert isinstance(shares, dict)
+        print(f"   {'':<24}{shares_line(shares, pp)}")
+
+
 def filter_runs(sim_s: float) -> dict[str, float]:
     """Wall seconds of ``sim_s`` of the filter under SC (20 kHz control, 1 us sub-steps, switching
     instants through the PWM unit): offline through the compiled loop (``lane``) and the Python
@@ -228,10 +306,29 @@ def filter_runs(sim_s: float) -> dict[str, float]:
             if launch(run_cfg, Path(tmp), verbose=False) != 0:
                 raise RuntimeError(f"the filter's lockstep benchmark run over {name} failed")
             out[name] = float(json.loads((Path(tmp) / "summary.json").read_text())["wall_s"])
+            for part, us in tick_shares(Path(tmp), out[name]).items():
+                out[f"{name}_{part}"] = us
     cpus = sorted(os.sched_getaffinity(0))
     out["zmq_pingpong"] = pingpong(cpus[-1], cpus[-1], 5000)
     out["unix_pingpong"] = unix_pingpong(cpus[0], cpus[-1], 20000, busy=True)
     return out
+
+
+def filter_rows(f_s: float) -> None:
+    """Section 6: the filter offline and in lockstep over both transports, against real time."""
+    f = filter_runs(f_s)
+    print(f"\n6. the shunt active filter (SC), {f_s:g} s at 20 kHz control and 1 us sub-steps, against "
+          "real time")
+    print(f"   offline {f['lane']:.2f} s ({f_s / f['lane']:.1f}x real time) in the compiled loop, against "
+          f"{f['loop']:.2f} s in the Python loop ({f['loop'] / f['lane']:.1f} times slower)")
+    for name, what in (("zmq", "ZeroMQ, same CPU"), ("unix", "unix socket, busy-polling on split CPUs")):
+        print(f"   lockstep over {what}: {f[name]:.2f} s ({f_s / f[name]:.2f}x real time; "
+              f"{f_s * 20000 / f[name]:.0f} ticks/s against its bare ping-pong's {f[name + '_pingpong']:.0f} "
+              "round trips/s)")
+        shares = {k: f[f"{name}_{k}"] for k in ("tick", "plant", "controller", "link")}
+        met = "met" if f_s / f[name] >= FILTER_GOAL else "NOT MET"
+        goal = f"; goal >= {FILTER_GOAL:g}x real time: {met}" if name == "unix" else ""
+        print(f"     {shares_line(shares, f[name + '_pingpong'])}{goal}")
 
 
 GOALS = {(1000, "zmq"): (0.1, 1.2), (10000, "unix"): (0.5, None)}
@@ -388,19 +485,18 @@ def main(quick: bool = False, only: str | None = None) -> int:
     if only == "realtime":
         realtime_rows(rt_s, same, other)
         return 0
+    if only == "lockstep":
+        lockstep_rows(n_pp, sim_s, same, other if len(cpus) > 1 else same)
+        return 0
+    if only == "filter":
+        filter_rows(0.2 if quick else 2.0)
+        return 0
     if only == "startup":
         startup_rows(3 if quick else 7)
         return 0
     print(f"hil bench ({'quick' if quick else 'full'}): {len(cpus)} CPUs, python {sys.version.split()[0]}")
 
-    print("\n1. lockstep loop (quadrotor + PID + records) against a bare pyzmq ping-pong, same run")
-    print(f"   {'placement':<12}{'ping-pong /s':>14}{'loop ticks /s':>15}{'ratio':>8}{'x real time':>13}")
-    placements = [("same-cpu", same, same)] + ([("split", other, same)] if len(cpus) > 1 else [])
-    for name, a, b in placements:
-        pp = pingpong(a, b, n_pp)
-        s = loop_run([f"run.duration_s={sim_s}", f"run.placement={name!r}"])
-        ticks_s = float(s["ticks"]) / float(s["wall_s"])  # type: ignore[arg-type]
-        print(f"   {name:<12}{pp:>14.0f}{ticks_s:>15.0f}{ticks_s / pp:>8.2f}{ticks_s / 1000:>13.1f}")
+    lockstep_rows(n_pp, sim_s, same, other if len(cpus) > 1 else same)
 
     realtime_rows(rt_s, same, other)
 
@@ -424,16 +520,7 @@ def main(quick: bool = False, only: str | None = None) -> int:
     print("\n5. plant cost (quadrotor, RK4) per sub-step, against the same-CPU ping-pong round trip")
     print(f"   {cost:.2f} us per sub-step = {cost * pp / 1e6:.3f} round trips ({1e6 / pp:.1f} us each)")
 
-    f_s = 0.2 if quick else 2.0
-    f = filter_runs(f_s)
-    print(f"\n6. the shunt active filter (SC), {f_s:g} s at 20 kHz control and 1 us sub-steps, against "
-          "real time")
-    print(f"   offline {f['lane']:.2f} s ({f_s / f['lane']:.1f}x real time) in the compiled loop, against "
-          f"{f['loop']:.2f} s in the Python loop ({f['loop'] / f['lane']:.1f} times slower)")
-    for name, what in (("zmq", "ZeroMQ, same CPU"), ("unix", "unix socket, busy-polling on split CPUs")):
-        print(f"   lockstep over {what}: {f[name]:.2f} s ({f_s / f[name]:.2f}x real time; "
-              f"{f_s * 20000 / f[name]:.0f} ticks/s against its bare ping-pong's {f[name + '_pingpong']:.0f} "
-              "round trips/s)")
+    filter_rows(0.2 if quick else 2.0)
 
     startup_rows(3 if quick else 7)
 
