@@ -130,8 +130,10 @@ class Link:
             raise self._gone(gone) from None
         if taken:
             self.last_tx_ns = now
-        else:
+        elif wait:
             self._send(payload, wait)
+        else:
+            self.counters["send_full"] += 1  # as in _send: dropped, never waited for
         return now
 
     def send_control(self, kind: str, wait: bool = False, **fields: Any) -> None:
