@@ -55,6 +55,20 @@ class Draws:
         self._i = i + 1
         return self._buf[i]
 
+    def take(self, n: int) -> np.ndarray:
+        """The next ``n`` draws at once, each block fetched from the generator at the draw that
+        :meth:`next` would fetch it at (a compiled loop's draws, taken ahead in the same order)."""
+        parts = []
+        while n > 0:
+            if self._i == len(self._buf):
+                self._buf = self._draw(*self._args, size=self.BLOCK).tolist()
+                self._i = 0
+            m = min(n, len(self._buf) - self._i)
+            parts.append(np.array(self._buf[self._i:self._i + m]))
+            self._i += m
+            n -= m
+        return np.concatenate(parts) if parts else np.empty(0)
+
 
 def Normals(rng: np.random.Generator) -> Draws:
     return Draws(rng, "standard_normal")
@@ -69,22 +83,64 @@ class Converter:
         self.spec = spec
         self.lsb = (spec.max_v - spec.min_v) / 2.0**spec.bits
         self.top = 2**spec.bits - 1
-        self.saturated = 0
+        self._counts: list[tuple[np.ndarray, int]] = []
+        """(a bank's saturation counts, this converter's index in it), for every bank it is in."""
         self._min, self._inv_lsb = spec.min_v, 1.0 / self.lsb
         self._gain, self._offset = 1.0 + spec.gain_error, spec.offset_v
         self._affine = spec.gain_error != 0.0 or spec.offset_v != 0.0
         self._sigma = spec.noise_v
-        self._noise = Normals(rng) if spec.noise_v and rng is not None else None
+        self.noise = Normals(rng) if spec.noise_v and rng is not None else None
+        """The noise's draws (None: noiseless), standard normal, scaled by ``noise_v``."""
         self._bank = ConverterBank([self])
         """This converter alone, built once: the same arithmetic as the chains' banks."""
+
+    @property
+    def saturated(self) -> int:
+        """Conversions clipped to the range so far (in every bank this converter is in)."""
+        return sum(int(counts[i]) for counts, i in self._counts)
 
     def __call__(self, v: float) -> float:
         """One value (the chains convert whole frames through a :class:`ConverterBank`)."""
         return self._bank([v])[0]
 
 
+# A bank's row of parameters per signal, as :func:`convert_frame` takes them.
+CB_PRE_SCALE, CB_PRE_OFFSET, CB_POST_SCALE, CB_POST_OFFSET, CB_QUANTISED = range(5)
+CB_MIN_V, CB_INV_LSB, CB_LSB, CB_TOP, CB_SIGMA, CB_NOISY = range(5, 11)
+CB_WIDTH = 11
+
+
+@kernel
+def convert_frame(values: np.ndarray, params: np.ndarray, noise: np.ndarray, counts: np.ndarray,
+                  out: np.ndarray) -> None:
+    """One frame through a bank (rows of ``params``, one per signal: :class:`ConverterBank`):
+    ``out[i] = (q(values[i] * pre_scale + pre_offset) - post_offset) * post_scale``, where ``q``
+    adds ``sigma * noise[i]`` (volts; ``noise`` standard normal draws) when the converter is
+    noisy, then rounds to the nearest code (half up), clipping to [0, top] (each clip counted in
+    ``counts[i]``). A value that is not finite passes ``q`` unchanged (the loop then stops on it)."""
+    for i in range(values.shape[0]):
+        p = params[i]
+        v = values[i] * p[CB_PRE_SCALE] + p[CB_PRE_OFFSET]
+        if p[CB_QUANTISED] != 0.0:
+            if p[CB_NOISY] != 0.0:
+                v += p[CB_SIGMA] * noise[i]
+            f = (v - p[CB_MIN_V]) * p[CB_INV_LSB] + 0.5
+            if math.isfinite(f):
+                if f < 0.0:
+                    counts[i] += 1
+                    code = 0.0
+                elif f >= p[CB_TOP] + 1.0:
+                    counts[i] += 1
+                    code = p[CB_TOP]
+                else:
+                    code = math.floor(f)
+                v = p[CB_MIN_V] + code * p[CB_LSB]
+        out[i] = (v - p[CB_POST_OFFSET]) * p[CB_POST_SCALE]
+
+
 class ConverterBank:
-    """One frame's signals, each through its own affine map and converter, in one tight loop.
+    """One frame's signals, each through its own affine map and converter, in one compiled call
+    (:func:`convert_frame`, which compiled loops call with :attr:`params` too).
 
     Signal i becomes ``(q(v * pre_scale + pre_offset) - post_offset) * post_scale``, where ``q``
     is converter i (or the identity for None): the conditioning of a chain end (units to volts
@@ -98,29 +154,33 @@ class ConverterBank:
         self.converters = list(converters)
         pre = pre or [(1.0, 0.0)] * n
         post = post or [(1.0, 0.0)] * n
-        self._rows = []
-        for c, (ps, po), (qs, qo) in zip(converters, pre, post):
+        self.params = np.zeros((n, CB_WIDTH))
+        """The bank's parameters, a row per signal (``CB_PRE_SCALE`` ... ``CB_NOISY``)."""
+        self.counts = np.zeros(n, dtype=np.int64)
+        """Saturations so far, per signal."""
+        self.noises = [c.noise if c is not None else None for c in converters]
+        """Each signal's noise draws (None: none)."""
+        self._noisy = [(i, d) for i, d in enumerate(self.noises) if d is not None]
+        self._noise = np.zeros(n)
+        for i, (c, (ps, po), (qs, qo)) in enumerate(zip(converters, pre, post)):
             if c is not None and c._affine:  # the converter's gain and offset errors, folded in
                 ps, po = ps * c._gain, po * c._gain + c._offset
-            q = None if c is None else (c._min, c._inv_lsb, c.lsb, c.top, c._sigma, c._noise)
-            self._rows.append((ps, po, qs, qo, q))
+            row = self.params[i]
+            row[CB_PRE_SCALE], row[CB_PRE_OFFSET], row[CB_POST_SCALE], row[CB_POST_OFFSET] = ps, po, qs, qo
+            if c is not None:
+                row[CB_QUANTISED], row[CB_MIN_V], row[CB_INV_LSB], row[CB_LSB] = 1.0, c._min, c._inv_lsb, c.lsb
+                row[CB_TOP], row[CB_SIGMA] = c.top, c._sigma
+                row[CB_NOISY] = float(c.noise is not None)
+                c._counts.append((self.counts, i))
 
     def __call__(self, values: Sequence[float]) -> list[float]:
-        out = []
-        floor = math.floor
-        for i, (v, (ps, po, qs, qo, q)) in enumerate(zip(values, self._rows)):
-            v = v * ps + po
-            if q is not None:
-                mn, inv, lsb, top, sigma, noise = q
-                if noise is not None:
-                    v += sigma * noise.next()
-                code = floor((v - mn) * inv + 0.5)  # round half up, not to even
-                if code < 0 or code > top:
-                    self.converters[i].saturated += 1  # type: ignore[union-attr]
-                    code = 0 if code < 0 else top
-                v = mn + code * lsb
-            out.append((v - qo) * qs)
-        return out
+        noise = self._noise
+        for i, draws in self._noisy:
+            noise[i] = draws.next()
+        out = np.empty(len(self.converters))
+        convert_frame(np.asarray(values, dtype=float), self.params, noise, self.counts, out)
+        result: list[float] = out.tolist()
+        return result
 
     def saturations(self) -> int:
         return sum(c.saturated for c in self.converters if c is not None)

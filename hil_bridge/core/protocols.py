@@ -358,6 +358,10 @@ class Pairing:
     lane: Callable[[Any, Any], Any] | None = None
     """The compiled offline loop for (plant core, controller core), or None if it cannot serve
     their chains (:func:`hil_bridge.run.cores.simulate` then steps the cores from Python)."""
+    lanes: Callable[[Sequence[tuple[Any, Any]]], Sequence[Any] | None] | None = None
+    """Many offline runs at once (a sweep's points): for fresh (plant core, controller core)
+    pairs, each run's loop, already flown (its ``run`` hands over the rows), or None if it cannot
+    fly them all (:func:`hil_bridge.run.cores.simulate_many`)."""
 
 
 P = TypeVar("P")
