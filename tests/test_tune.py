@@ -180,6 +180,9 @@ SWARM_CASES = {
     "sc": ("quadrotor-sc.toml",
            {"controller.params.x.lambda_1_s": [0.3, 5.0], "controller.params.phi.t_s": [0.03, 0.5]},
            [[1.5, 0.08], [4.0, 0.05], [0.5, 0.3]]),
+    "sc-ds1104": ("quadrotor-sc-ds1104.toml",  # over the DS1104 bench: converters, noise, jitter
+                  {"controller.params.x.lambda_1_s": [0.3, 5.0], "controller.params.phi.t_s": [0.03, 0.5]},
+                  [[1.5, 0.08], [4.0, 0.05], [0.5, 0.3]]),
     "smc": ("quadrotor-smc.toml",
             {"controller.params.x.k": [0.0, 1.0], "controller.vehicle.mass_kg": [0.3, 0.7]},
             [[0.2, 0.486], [0.0, 0.6], [0.8, 0.4]]),
@@ -197,12 +200,14 @@ def _swarm_config(name: str, duration: float,
 
 
 @pytest.mark.parametrize("name", sorted(SWARM_CASES))
-def test_a_swarm_flown_at_once_costs_what_its_runs_cost_one_by_one(name: str) -> None:
-    """The compiled swarm kernel flies each particle as the offline loop does: the same costs,
-    bit for bit, including a particle whose flight diverges."""
+def test_a_swarm_flown_at_once_costs_what_its_runs_cost_one_by_one(name: str,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled swarm kernel flies each particle as the offline Python loop does: the same
+    costs, bit for bit, including a particle whose flight diverges."""
     cfg, xs = _swarm_config(name, 20.0 if name == "pid" else 3.0)
     batched = SwarmEvaluator(cfg, 2)
     at_once = batched(xs)
+    monkeypatch.setenv("HIL_PYTHON_LOOP", "1")  # one by one through the cores, not a compiled lane
     one_by_one = SwarmEvaluator(cfg, 1, batched=False)(xs)
     assert batched.batched_evaluations == len(xs)
     assert at_once.tolist() == one_by_one.tolist()
@@ -210,10 +215,11 @@ def test_a_swarm_flown_at_once_costs_what_its_runs_cost_one_by_one(name: str) ->
     assert len(set(at_once.tolist())) == 3  # the positions did reach the runs
 
 
-def test_a_swarm_over_a_non_ideal_bench_is_flown_by_the_ordinary_loop() -> None:
-    """Board chains and link impairments are not in the kernel: such a swarm falls back to the
-    offline loop (here in this process) and still costs each particle what run_cost says."""
-    cfg, xs = _swarm_config("sc", 1.0, ["link.down.delay_s=0.002"])
+def test_a_swarm_over_a_bench_the_kernel_does_not_cover_is_flown_by_the_ordinary_loop() -> None:
+    """A duplicating link is not in the kernel's plan (hil_bridge.board.plan): such a swarm falls
+    back to the offline loop (here in this process) and still costs each particle what run_cost
+    says."""
+    cfg, xs = _swarm_config("sc", 1.0, ["link.down.delay_s=0.002", "link.down.duplicate=0.1"])
     evaluator = SwarmEvaluator(cfg, 1)
     costs = evaluator(xs[:2])
     assert evaluator.batched_evaluations == 0
