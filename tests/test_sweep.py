@@ -88,6 +88,34 @@ def test_seeds_are_derived_from_run_seed_and_load_sweep_works_without_pandas(
     assert [p.name for p in (out / "plots").iterdir()] == ["itae-vs-link.up.jitter_s.png"]
 
 
+def test_points_flown_at_once_give_the_rows_of_the_python_loop_one_by_one(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Over the DS1104 bench (noisy converters, jitter both ways), with two workers the points
+    of one config are flown in one compiled call (run_batch); each row is the row of that
+    point's ordinary Python loop, bit for bit, diverged runs included."""
+    args = ["sweep", str(BENCH), "--grid", "link.up.delay_s=0.0005,0.1", "--seeds", "2",
+            "--set", "run.duration_s=1.5", "--plot", "metrics.z.itae"]
+    batches: list[int] = []
+    real = sw.run_batch
+
+    def counted(tasks: Any) -> Any:
+        rows = real(tasks)
+        batches.append(len(rows or []))
+        return rows
+
+    monkeypatch.setattr(sw, "run_batch", counted)
+    assert cli.main([*args, "--workers", "2", "--out", str(tmp_path / "at-once")]) == 0
+    assert batches == [4]
+    monkeypatch.setenv("HIL_PYTHON_LOOP", "1")
+    assert cli.main([*args, "--workers", "1", "--out", str(tmp_path / "python")]) == 0
+    at_once = sorted(rows_of(tmp_path / "at-once"), key=lambda r: r["run"])
+    python = sorted(rows_of(tmp_path / "python"), key=lambda r: r["run"])
+    assert {r["exit_code"] for r in python} == {0, 6}  # some diverged, some did not
+    assert [sorted(r) for r in at_once] == [sorted(r) for r in python]
+    for a, b in zip(at_once, python):
+        assert all(a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]) for k in a)  # NaN: an empty cell
+
+
 def test_a_swept_link_value_wins_over_the_bench_and_hil_rows_equal_offline_rows(tmp_path: Path) -> None:
     args = ["sweep", str(QUAD), "--grid", "link.up.delay_s=0.004", "--with-bench", str(BENCH),
             "--set", "run.duration_s=0.5", "--plot", "metrics.z.itae"]

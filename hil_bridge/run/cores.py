@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gc
 import json
+import os
 import signal
 import sys
 import time
@@ -25,6 +26,7 @@ from hil_bridge.board.chains import CommandIn, CommandOut, CommandSpec, MeasureI
 from hil_bridge.board.faults import FaultSchedule, SignalFaults, fault_rng
 from hil_bridge.board.impair import ImpairmentSpec
 from hil_bridge.config import Config
+from hil_bridge.core import registry
 from hil_bridge.core.constants import NS_PER_S
 from hil_bridge.core.exits import Exit
 from hil_bridge.core.protocols import (
@@ -54,6 +56,7 @@ from hil_bridge.run.clock import START_DELAY_NS, PlacementError, apply_placement
 from hil_bridge.run.offline import (
     CONTROLLER_BOARD,
     PLANT_BOARD,
+    Loop,
     PythonLoop,
     build_law,
     build_model,
@@ -262,6 +265,26 @@ def simulate(cfg: Config, out_dir: Path) -> Outcome:
     pairing registers for the plant and the law when it knows the run's chains, else the
     Python loop; both record the same rows."""
     plant, ctrl = PlantCore(cfg), ControllerCore(cfg)
+    return _simulate(cfg, out_dir, plant, ctrl, offline_loop(plant, ctrl))
+
+
+def simulate_many(cfgs: Sequence[Config], out_dirs: Sequence[Path]) -> list[Outcome] | None:
+    """The offline runs of ``cfgs`` (into ``out_dirs``) flown at once by the compiled loops a
+    pairing registers for their plant and law (``Pairing.lanes``), each recorded as
+    :func:`simulate` records it; None (nothing run) where the pairing cannot fly them all."""
+    first = cfgs[0]
+    fused = registry.pairing(first.plant.cls, first.controller.cls)
+    if fused is None or fused.lanes is None or os.environ.get("HIL_PYTHON_LOOP") == "1":
+        return None
+    cores = [(PlantCore(c), ControllerCore(c)) for c in cfgs]
+    loops = fused.lanes(cores)
+    if loops is None:
+        return None
+    return [_simulate(c, d, plant, ctrl, loop) for c, d, (plant, ctrl), loop in zip(cfgs, out_dirs, cores, loops)]
+
+
+def _simulate(cfg: Config, out_dir: Path, plant: PlantCore, ctrl: ControllerCore, loop: Loop) -> Outcome:
+    """:func:`simulate` with its cores and loop made."""
     model = plant.model
     prec = Recorder(out_dir / "plant", plant.columns, PLANT_TIMING, plant.groups)
     crec = Recorder(out_dir / "controller", ctrl.columns, CONTROLLER_TIMING, ctrl.groups)

@@ -166,14 +166,20 @@ def flatten(summary: dict[str, Any]) -> dict[str, Any]:
     return dict(_scalars({k: v for k, v in summary.items() if k not in NOT_METRICS}))
 
 
-def run_task(task: Task) -> dict[str, Any]:
-    """Run ``task`` in its own folder (emptied first) and return its row. The records are removed
-    afterwards unless ``keep_records``; the config, outcome and summary stay."""
-    from hil_bridge.run.launcher import launch, write_config
+def _fresh(task: Task) -> Path:
+    """The task's folder, emptied."""
     run_dir = Path(task.run_dir)
     if run_dir.exists():
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
+    return run_dir
+
+
+def run_task(task: Task) -> dict[str, Any]:
+    """Run ``task`` in its own folder (emptied first) and return its row. The records are removed
+    afterwards unless ``keep_records``; the config, outcome and summary stay."""
+    from hil_bridge.run.launcher import launch, write_config
+    run_dir = _fresh(task)
     cfg = point_config(task.config, task.overrides, task.bench, task.point)
     if task.how == "offline":
         write_config(cfg, run_dir)
@@ -187,6 +193,11 @@ def run_task(task: Task) -> dict[str, Any]:
         if code == int(Exit.INTERRUPTED):
             raise KeyboardInterrupt
         s = json.loads((run_dir / "summary.json").read_text())
+    return task_row(task, run_dir, s)
+
+
+def task_row(task: Task, run_dir: Path, s: dict[str, Any]) -> dict[str, Any]:
+    """The row of a run of ``task`` whose summary is ``s``; its records removed unless kept."""
     if not task.keep_records:
         for f in run_dir.glob("*.f64"):
             f.unlink()
@@ -204,10 +215,43 @@ def run_or_report(task: Task) -> dict[str, Any]:
     try:
         return run_task(task)
     except Exception as exc:
-        last = traceback.format_exception_only(type(exc), exc)[-1].strip()
-        return {"run": task.index, "config": task.config, "setting": "bench" if task.bench else "ideal",
-                **{k: v for k, v in task.point if k != "run.seed"}, "seed": task.seed,
-                "exit_code": int(Exit.FAILED), "exit_reason": f"internal error: {last}"}
+        return failed_row(task, exc)
+
+
+def failed_row(task: Task, exc: Exception) -> dict[str, Any]:
+    last = traceback.format_exception_only(type(exc), exc)[-1].strip()
+    return {"run": task.index, "config": task.config, "setting": "bench" if task.bench else "ideal",
+            **{k: v for k, v in task.point if k != "run.seed"}, "seed": task.seed,
+            "exit_code": int(Exit.FAILED), "exit_reason": f"internal error: {last}"}
+
+
+BATCH_RUNS = 32
+"""Offline runs of one config flown in one compiled call at most (each holds its records in
+memory until they are written)."""
+
+
+def run_batch(tasks: Sequence[Task]) -> list[dict[str, Any]] | None:
+    """The rows of these offline tasks (points of one config) flown at once by a pairing's
+    compiled loops (:func:`hil_bridge.run.cores.simulate_many`): the same records, so the same
+    rows, as :func:`run_task` one by one; None, with nothing run, where the pairing cannot."""
+    from hil_bridge.run.cores import simulate_many
+    from hil_bridge.run.launcher import write_config
+    try:
+        cfgs = [point_config(t.config, t.overrides, t.bench, t.point) for t in tasks]
+    except Exception:
+        return None  # a point that does not load: reported by run_task, one by one
+    dirs = [_fresh(t) for t in tasks]
+    for cfg, d in zip(cfgs, dirs):
+        write_config(cfg, d)
+    if simulate_many(cfgs, dirs) is None:
+        return None
+    rows = []
+    for t, c, d in zip(tasks, cfgs, dirs):
+        try:
+            rows.append(task_row(t, d, summarize(d, "offline", c.run.control_rate_hz, c.run.name, c.hash)))
+        except Exception as exc:
+            rows.append(failed_row(t, exc))
+    return rows
 
 
 def _ignore_sigint() -> None:
@@ -231,7 +275,11 @@ class Runner:
 
     def run(self, tasks: Sequence[Task], on_row: Callable[[dict[str, Any]], None]) -> None:
         """Call ``on_row`` with each row as its run finishes. KeyboardInterrupt propagates (the
-        rows already given to ``on_row`` are all that finished)."""
+        rows already given to ``on_row`` are all that finished). With more than one worker,
+        offline points of one config are flown together in compiled calls on ``workers`` threads
+        where a pairing can (:func:`run_batch`); the others run over the pool."""
+        if self.workers > 1 and len(tasks) > 1 and tasks[0].how == "offline":
+            tasks = self._batched(tasks, on_row)
         if self.workers <= 1 or not tasks or tasks[0].how != "offline" or (len(tasks) == 1 and not self.pool):
             for t in tasks:
                 on_row(run_or_report(t))
@@ -240,6 +288,28 @@ class Runner:
             self.pool = multiprocessing.get_context("fork").Pool(self.workers, initializer=_ignore_sigint)
         for row in self.pool.imap_unordered(run_or_report, tasks):
             on_row(row)
+
+    def _batched(self, tasks: Sequence[Task], on_row: Callable[[dict[str, Any]], None]) -> list[Task]:
+        """Run what :func:`run_batch` can fly; returns the tasks left for the pool."""
+        from hil_bridge.core.compiled import set_threads
+        groups: dict[tuple[Any, ...], list[Task]] = {}
+        for t in tasks:
+            groups.setdefault((t.config, t.overrides, t.bench), []).append(t)
+        left: list[Task] = []
+        for group in groups.values():
+            for i in range(0, len(group), BATCH_RUNS):
+                chunk = group[i:i + BATCH_RUNS]
+                if len(chunk) < 2:
+                    left.extend(chunk)
+                    continue
+                set_threads(self.workers)
+                rows = run_batch(chunk)
+                if rows is None:
+                    left.extend(group[i:])
+                    break
+                for row in rows:
+                    on_row(row)
+        return left
 
     def close(self, terminate: bool = False) -> None:
         if self.pool is not None:
