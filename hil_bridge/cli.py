@@ -514,11 +514,12 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="measure the loop, the link and real-time pacing")
     p.add_argument("--quick", action="store_true", help="short runs (a smoke check of the benchmark)")
-    p.add_argument("--only", choices=("lockstep", "realtime", "filter", "startup"),
+    p.add_argument("--only", choices=("lockstep", "realtime", "filter", "startup", "studies"),
                    help="run one section only (lockstep: the loop against bare exchanges, with where a "
                    "tick goes; filter: the filter against real time; realtime: the real-time rows "
                    "against the bare pacing loop; startup: check, compare and sim against "
-                   "the bare interpreter)")
+                   "the bare interpreter; studies: a sweep and a tuning over impairments, flown at once "
+                   "against the process pool)")
     p.set_defaults(func=cmd_bench)
     return top
 

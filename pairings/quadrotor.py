@@ -16,7 +16,7 @@ delays, uniform or normal jitter, loss without jitter); any other is flown by th
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
@@ -119,7 +119,8 @@ def fly_run(plant_c: np.ndarray, mixer_c: np.ndarray, h: float, substeps: int, m
                 if down_mode == RX_RAW:
                     seg_u[n - 1] = wires_down[down_src[a]]
                 else:
-                    convert_frame(wires_down[down_src[a]], ci, down_noise[a], counts[COMMAND_IN], seg_u[n - 1])
+                    convert_frame(wires_down[down_src[a]], ci, down_noise[a], counts[COMMAND_IN],
+                                  seg_u[n - 1])
             u_now[:] = seg_u[n - 1]
         prow = prows[k]
         prow[0], prow[1], prow[2], prow[3], prow[4] = k, t, 0.0, -1.0, 0.0
@@ -170,8 +171,8 @@ class Flights:
                               p_layout.span("extras").start, c_layout.span("inputs").start,
                               c_layout.span("references").start, c_layout.span("outputs").start])
         runs, ticks = len(cores), self.cfg.run.ticks
-        self.prows = np.full((runs, ticks, len(plant.columns)), np.nan)
-        self.crows = np.full((runs, ticks, len(ctrl.columns)), np.nan)
+        self.prows = np.empty((runs, ticks, len(plant.columns)))  # rows past a run's end: unset
+        self.crows = np.empty((runs, ticks, len(ctrl.columns)))
         width = max(len(plant.model.outputs), len(plant.model.inputs))
         self.counts = np.zeros((runs, 4, width), dtype=np.int64)
         self.done = np.zeros(runs, dtype=np.int64)
@@ -184,8 +185,8 @@ class Flights:
         n_meas, n_cmd = len(m.outputs), len(m.inputs)
         empty_bank = np.zeros((max(n_meas, n_cmd), 11))
         return (m.coefficients, m.mixer, m.h, c.substeps, m.method, np.array(m.initial_state()), law.law_kind,
-                law.gains, law.model, law.nominal, law.trajectory.code, law.trajectory.q, c.run.control_rate_hz,
-                c.dt_s, c.run.ticks, pl.sensors, pl.measure_out is not None,
+                law.gains, law.model, law.nominal, law.trajectory.code, law.trajectory.q,
+                c.run.control_rate_hz, c.dt_s, c.run.ticks, pl.sensors, pl.measure_out is not None,
                 empty_bank[:n_meas] if pl.measure_out is None else pl.measure_out, pl.measure_in is not None,
                 empty_bank[:n_meas] if pl.measure_in is None else pl.measure_in, pl.up_src, pl.up_noise,
                 pl.held0, pl.safe_up, pl.command_out is not None,
@@ -196,17 +197,19 @@ class Flights:
 
     def fly(self, parallel: bool) -> None:
         """Fly every run: on the machine's cores (``parallel``), or one after another here."""
+        one: Callable[..., tuple[int, int]] = fly_run  # called with its arguments unpacked
+        many: Callable[..., None] = fly_swarm
         if not parallel:
             for p in range(len(self.cores)):
-                self.done[p], self.why[p] = fly_run(*self._args(p), self.cols, self.prows[p], self.crows[p],
-                                                    self.counts[p])
+                self.done[p], self.why[p] = one(*self._args(p), self.cols, self.prows[p], self.crows[p],
+                                                self.counts[p])
         else:
             per_run = [self._args(p) for p in range(len(self.cores))]
             stacked = [np.array(_padded([a[i] for a in per_run])) if isinstance(per_run[0][i], np.ndarray)
                        else np.array([a[i] for a in per_run]) for i in range(len(per_run[0]))]
             shared = {3, 6, 12, 13, 14}  # substeps, law kind, rate, dt, ticks: one for all runs
             args = [per_run[0][i] if i in shared else stacked[i] for i in range(len(per_run[0]))]
-            fly_swarm(*args, self.cols, self.prows, self.crows, self.counts, self.done, self.why)
+            many(*args, self.cols, self.prows, self.crows, self.counts, self.done, self.why)
         for p, (plant, ctrl) in enumerate(self.cores):
             k, why = int(self.done[p]), int(self.why[p])
             up = k + (why != DONE)  # the controller board took the diverging tick's frame too
@@ -270,7 +273,8 @@ def fly_cores(cores: Sequence[tuple[Any, Any]], parallel: bool = True) -> Flight
     plans = []
     for plant, ctrl in cores:
         c = plant.cfg
-        if type(ctrl.law) is not type(first_ctrl.law) or (c.run.ticks, c.run.control_rate_hz, c.substeps) != layout:
+        same = (c.run.ticks, c.run.control_rate_hz, c.substeps) == layout
+        if type(ctrl.law) is not type(first_ctrl.law) or not same:
             return None
         plan = _qualifies(plant, ctrl)
         if plan is None:

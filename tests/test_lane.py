@@ -40,8 +40,10 @@ CASES: dict[str, tuple[Path, list[str]]] = {
                               "link.up.ge_loss_bad=0.9", "link.up.ge_loss_good=0.01",
                               'link.up.on_missing="safe"']),
     "markov4": (DS1104, ["link.down.jitter_s=0.0", 'link.down.loss="markov4"', "link.down.p13=0.05",
-                         "link.down.p14=0.02", "link.down.p23=0.1", "link.down.p31=0.3", "link.down.p32=0.2"]),
-    "saturating": (DS1104, ["command.signals.U1.volts_per_unit=2.5", "measure.signals.phi.volts_per_unit=150.0"]),
+                         "link.down.p14=0.02", "link.down.p23=0.1", "link.down.p31=0.3",
+                         "link.down.p32=0.2"]),
+    "saturating": (DS1104, ["command.signals.U1.volts_per_unit=2.5",
+                            "measure.signals.phi.volts_per_unit=150.0"]),
     "diverging": (PID, ["link.up.delay_s=0.09", "controller.params.phi.kp=60.0"]),
 }
 

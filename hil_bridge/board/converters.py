@@ -57,14 +57,16 @@ class Draws:
 
     def take(self, n: int) -> np.ndarray:
         """The next ``n`` draws at once, each block fetched from the generator at the draw that
-        :meth:`next` would fetch it at (a compiled loop's draws, taken ahead in the same order)."""
+        :meth:`next` would fetch it at (a compiled loop's draws, taken ahead in the same order).
+        A block fetched here is kept as an array: :meth:`next` then hands out its values as
+        numpy floats (the same values)."""
         parts = []
         while n > 0:
             if self._i == len(self._buf):
-                self._buf = self._draw(*self._args, size=self.BLOCK).tolist()
+                self._buf = self._draw(*self._args, size=self.BLOCK)
                 self._i = 0
             m = min(n, len(self._buf) - self._i)
-            parts.append(np.array(self._buf[self._i:self._i + m]))
+            parts.append(np.asarray(self._buf[self._i:self._i + m]))
             self._i += m
             n -= m
         return np.concatenate(parts) if parts else np.empty(0)
@@ -168,7 +170,8 @@ class ConverterBank:
             row = self.params[i]
             row[CB_PRE_SCALE], row[CB_PRE_OFFSET], row[CB_POST_SCALE], row[CB_POST_OFFSET] = ps, po, qs, qo
             if c is not None:
-                row[CB_QUANTISED], row[CB_MIN_V], row[CB_INV_LSB], row[CB_LSB] = 1.0, c._min, c._inv_lsb, c.lsb
+                row[CB_QUANTISED], row[CB_MIN_V] = 1.0, c._min
+                row[CB_INV_LSB], row[CB_LSB] = c._inv_lsb, c.lsb
                 row[CB_TOP], row[CB_SIGMA] = c.top, c._sigma
                 row[CB_NOISY] = float(c.noise is not None)
                 c._counts.append((self.counts, i))

@@ -268,8 +268,9 @@ def plan_chains(plant: Any, ctrl: Any) -> ChainPlan | None:
     else:
         def arrivals(values: np.ndarray, known: int) -> np.ndarray:
             due = _link(down_spec, down_imp, values, min(ticks, known), substeps, rate).due
-            at = due[due >= 0] // substeps
-            return at[at < ticks]
+            at: np.ndarray = due[due >= 0] // substeps
+            inside: np.ndarray = at[at < ticks]
+            return inside
         noisy = _noisy(ci.bank) if mode == RX_BANK else []
         values, draws = _draw_in_order(*down_stream, ticks, noisy, arrivals)
         down = _link(down_spec, down_imp, values, ticks, substeps, rate)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import sys
 from collections.abc import Callable, Iterator
 from typing import Any, TypeVar, cast
 
@@ -100,9 +101,28 @@ def interpreted() -> Iterator[None]:
         _interpreting -= 1
 
 
+BLAS_PROBE = "scipy.linalg.cython_blas"
+"""What numba imports to learn whether a BLAS is there (``numba.np.arraymath``'s ``_check_blas``,
+run when the first kernel is compiled or loaded): all of ``scipy.linalg``, about a third of a
+second."""
+
+
 def _numba() -> Any:
-    """numba, imported at the first need."""
-    import numba
+    """numba, imported at the first need, without the BLAS probe: the probe's answer only picks
+    how a kernel calling ``np.convolve`` or ``np.correlate`` (none here) forms its inner products.
+    Compiling a kernel that needs a BLAS (``@``, ``np.dot``, ``np.linalg``) still imports it
+    (numba's ``ensure_blas``), and so does anything that imports ``scipy.linalg`` later."""
+    if "numba" in sys.modules:
+        return sys.modules["numba"]
+    probe = BLAS_PROBE not in sys.modules
+    if probe:
+        sys.modules[BLAS_PROBE] = None  # type: ignore[assignment]  # importing it raises ImportError
+    try:
+        import numba
+        import numba.np.arraymath  # where the probe runs (at the first compile, else)
+    finally:
+        if probe:
+            del sys.modules[BLAS_PROBE]
     return numba
 
 

@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -51,7 +51,6 @@ from hil_bridge.core.records import CONTROLLER_TIMING as CONTROLLER_TIMING  # re
 from hil_bridge.core.records import PLANT_TIMING as PLANT_TIMING
 from hil_bridge.core.signals import SignalTable
 from hil_bridge.link.base import Interrupted, LinkError, PeerCompleted
-from hil_bridge.link.session import Link, open_link
 from hil_bridge.run.clock import START_DELAY_NS, PlacementError, apply_placement, wait_until
 from hil_bridge.run.offline import (
     CONTROLLER_BOARD,
@@ -65,6 +64,9 @@ from hil_bridge.run.offline import (
     offline_loop,
 )
 from hil_bridge.run.offline import Diverged as Diverged  # re-exported: the nodes raise it too
+
+if TYPE_CHECKING:
+    from hil_bridge.link.session import Link
 
 COMPUTE_NS = CONTROLLER_CLOCK.index("compute_ns")
 """The controller row's column for the law's compute time (filled in once the frame is sent)."""
@@ -280,7 +282,8 @@ def simulate_many(cfgs: Sequence[Config], out_dirs: Sequence[Path]) -> list[Outc
     loops = fused.lanes(cores)
     if loops is None:
         return None
-    return [_simulate(c, d, plant, ctrl, loop) for c, d, (plant, ctrl), loop in zip(cfgs, out_dirs, cores, loops)]
+    return [_simulate(c, d, plant, ctrl, loop)
+            for c, d, (plant, ctrl), loop in zip(cfgs, out_dirs, cores, loops)]
 
 
 def _simulate(cfg: Config, out_dir: Path, plant: PlantCore, ctrl: ControllerCore, loop: Loop) -> Outcome:
@@ -369,6 +372,7 @@ def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
     if out.code == int(Exit.CONFIG):
         out.write(out_dir)
         return out
+    from hil_bridge.link.session import open_link  # the transports: only the nodes need them
     try:
         link = open_link(role, endpoint, cfg.link, rx=rx, tx=tx, stop=stop,
                          realtime=cfg.run.mode == "realtime")

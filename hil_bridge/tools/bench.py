@@ -268,6 +268,87 @@ def scheduler_rates(runs: int, sim_s: float) -> dict[str, float]:
     return out
 
 
+STUDY_GOALS = {"sweep": 10.0, "tune_s": 60.0}
+"""Study goals (issue 14): a 30-run delay/jitter sweep of the 20 s helix at least 10 times faster
+flown at once than over the per-run process pool; SC tuned over the DS1104 bench (30 x 50) in
+60 s at most."""
+
+
+def sweep_seconds(workers: int) -> tuple[float, float, int]:
+    """Wall seconds of the runs of a 30-run delay/jitter sweep of the 20 s helix (the PID
+    cascade, ``link.up.delay_s`` x ``link.up.jitter_s``, uniform), as ``hil sweep`` runs them
+    (records, summaries, rows; not the plots): over the per-run process pool of ``workers``
+    through the Python loop (as before the compiled bench), then flown at once (compiled, on
+    ``workers`` threads, after a warm-up call). Also returns how many rows the two share."""
+    from hil_bridge.tools import sweep as sw
+    spec = sw.SweepSpec((str(CONFIG),), (sw.parse_grid("link.up.delay_s=0:0.004:5"),
+                                         sw.parse_grid("link.up.jitter_s=0:0.0025:6")), 1, (), None,
+                        "offline", ())
+    times, rows = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, python in (("pool", True), ("at-once", False)):
+            tasks = sw.tasks_of(spec, Path(tmp) / name)
+            got: list[dict[str, object]] = []
+            os.environ["HIL_PYTHON_LOOP"] = "1" if python else "0"
+            try:
+                with sw.Runner(workers) as runner:
+                    if not python:
+                        runner.run(sw.tasks_of(spec, Path(tmp) / "warm")[:2], lambda row: None)
+                    t0 = time.perf_counter()
+                    runner.run(tasks, got.append)
+                    times.append(time.perf_counter() - t0)
+            finally:
+                del os.environ["HIL_PYTHON_LOOP"]
+            rows.append({int(str(r["run"])): r for r in got})
+    same = sum(1 for k, r in rows[0].items() if rows[1].get(k) == r)
+    return times[0], times[1], same
+
+
+def tune_ds1104_seconds(workers: int) -> tuple[float, float, int, int]:
+    """Wall seconds of ``hil tune configs/quadrotor-sc-ds1104.toml`` (the compiled swarm over the
+    DS1104 bench), and of one of its swarm evaluations over the per-run process pool of
+    ``workers`` (the Python loop), with its particles and iterations."""
+    from hil_bridge.tools.tune import SwarmEvaluator, tune
+    path = CONFIG.with_name("quadrotor-sc-ds1104.toml")
+    cfg = config.load(path)
+    keys = list(cfg.tune.variables)
+    lo = np.array([cfg.tune.variables[k][0] for k in keys])
+    hi = np.array([cfg.tune.variables[k][1] for k in keys])
+    xs = lo + np.random.default_rng(0).random((cfg.tune.particles, len(keys))) * (hi - lo)
+    os.environ["HIL_PYTHON_LOOP"] = "1"
+    try:
+        pool = SwarmEvaluator(cfg, workers, batched=False)
+        t0 = time.perf_counter()
+        pool(xs)
+        one_pool = time.perf_counter() - t0
+        pool.close()
+    finally:
+        del os.environ["HIL_PYTHON_LOOP"]
+    SwarmEvaluator(cfg, workers)(xs[:2])  # loads the compiled swarm kernel
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        tune(cfg, path, quiet=True, out=Path(tmp) / "sc-pso-ds1104.toml")
+        wall = time.perf_counter() - t0
+    return wall, one_pool, cfg.tune.particles, cfg.tune.iterations
+
+
+def study_rows(workers: int = 2) -> None:
+    print(f"\n10. studies over impairments, flown at once (compiled) against the per-run process pool "
+          f"({workers} workers, the Python loop), same run")
+    pool, at_once, same = sweep_seconds(workers)
+    ratio = pool / at_once
+    print(f"   30-run delay/jitter sweep of the 20 s helix (quadrotor-pid, link.up.delay_s x jitter_s): "
+          f"pool {pool:.2f} s, at once {at_once:.2f} s, {ratio:.1f}x (rows equal: {same}/30); "
+          f"goal >= {STUDY_GOALS['sweep']:g}x: {'met' if ratio >= STUDY_GOALS['sweep'] else 'NOT MET'}")
+    wall, one_pool, particles, iterations = tune_ds1104_seconds(workers)
+    evaluations = iterations + 1
+    print(f"   SC tuned over the DS1104 bench ({particles} x {iterations}, 10 s helix): {wall:.1f} s "
+          f"(one swarm over the pool: {one_pool:.1f} s, so about {one_pool * evaluations:.0f} s for the "
+          f"{evaluations} swarms); goal <= {STUDY_GOALS['tune_s']:g} s: "
+          f"{'met' if wall <= STUDY_GOALS['tune_s'] else 'NOT MET'}")
+    print(f"   load average while measured: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
+
+
 def plant_cost_us(n: int) -> float:
     cfg = config.load(CONFIG)
     core = PlantCore(cfg)
@@ -524,6 +605,9 @@ def main(quick: bool = False, only: str | None = None) -> int:
     if only == "startup":
         startup_rows(3 if quick else 7)
         return 0
+    if only == "studies":
+        study_rows()
+        return 0
     print(f"hil bench ({'quick' if quick else 'full'}): {len(cpus)} CPUs, python {sys.version.split()[0]}")
 
     lockstep_rows(n_pp, sim_s, same, other if len(cpus) > 1 else same)
@@ -566,6 +650,8 @@ def main(quick: bool = False, only: str | None = None) -> int:
     print(f"   pool {d['pool']:.2f} runs/s; Dask {d['dask']:.2f} runs/s ({d['dask'] / d['pool']:.2f} of the "
           f"pool's); per-task overhead {d['overhead_s'] * 1e3:.2f} ms (no-op tasks on 2 workers); "
           f"the cluster started in {d['start_s']:.1f} s")
+    if not quick:
+        study_rows()
     return 0
 
 
@@ -575,5 +661,6 @@ if __name__ == "__main__":
     elif len(sys.argv) == 6 and sys.argv[1] == "--unix-pong":
         _unix_pong(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5] == "1")
     else:
-        only = "realtime" if "--realtime" in sys.argv else "startup" if "--startup" in sys.argv else None
+        only = next((o for o in ("lockstep", "realtime", "filter", "startup", "studies")
+                     if f"--{o}" in sys.argv), None)
         sys.exit(main(quick="--quick" in sys.argv, only=only))
