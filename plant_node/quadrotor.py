@@ -103,6 +103,14 @@ def mixer_coefficients(p: QuadrotorParams) -> np.ndarray:
 def derivatives(x: np.ndarray, w_cmd: np.ndarray, c: np.ndarray) -> np.ndarray:
     """x' of the model: ``x`` laid out as ``QuadrotorPlant.state``, ``w_cmd`` the four rotor speed
     commands (rad/s, already clipped by the mixer), ``c`` from :func:`coefficients`."""
+    out = np.empty(16)
+    derivatives_into(x, w_cmd, c, out)
+    return out
+
+
+@kernel
+def derivatives_into(x: np.ndarray, w_cmd: np.ndarray, c: np.ndarray, out: np.ndarray) -> None:
+    """:func:`derivatives` into ``out`` (16 values), which must not be ``x``."""
     a1, a2, a3, a4, a5, a6 = c[0], c[1], c[2], c[3], c[4], c[5]
     a7, a8, a9, a10, a11 = c[6], c[7], c[8], c[9], c[10]
     b1, b2, b3, b, d, m, inv_tau, g = c[11], c[12], c[13], c[14], c[15], c[16], c[17], c[18]
@@ -118,7 +126,6 @@ def derivatives(x: np.ndarray, w_cmd: np.ndarray, c: np.ndarray) -> np.ndarray:
     cphi, sphi, cth, sth = math.cos(phi), math.sin(phi), math.cos(th), math.sin(th)
     cpsi, spsi = math.cos(psi), math.sin(psi)
     thrust = u1 / m
-    out = np.empty(16)
     out[0], out[1], out[2], out[3], out[4], out[5] = vx, vy, vz, dphi, dth, dpsi
     out[6] = a9 * vx + (cphi * sth * cpsi + sphi * spsi) * thrust
     out[7] = a10 * vy + (cphi * sth * spsi - sphi * cpsi) * thrust
@@ -128,7 +135,6 @@ def derivatives(x: np.ndarray, w_cmd: np.ndarray, c: np.ndarray) -> np.ndarray:
     out[11] = a7 * dphi * dth + a8 * dpsi * dpsi + b3 * u4
     for i in range(4):
         out[12 + i] = (w_cmd[i] - x[12 + i]) * inv_tau
-    return out
 
 
 SENSOR_SIGNALS: Mapping[str, tuple[str, ...]] = {
@@ -148,17 +154,30 @@ METHODS = {"rk4": RK4, "euler": EULER}
 def advance_state(x: np.ndarray, w_cmd: np.ndarray, c: np.ndarray, h: float, n: int,
                   method: int) -> np.ndarray:
     """``n`` fixed steps ``h`` of the model with ``w_cmd`` held: classical RK4, or explicit Euler
-    (kept for checking RK4's order)."""
+    (kept for checking RK4's order); a new state (``x`` is left as it is). Written element by
+    element into arrays made once per call (the sub-steps allocate nothing): the same operations,
+    in the same order, as ``x + h / 6 (k1 + 2 k2 + 2 k3 + k4)`` on whole arrays."""
+    size = x.shape[0]
+    x = x.copy()
+    k1, k2, k3, k4, tmp = np.empty(size), np.empty(size), np.empty(size), np.empty(size), np.empty(size)
+    half, sixth = 0.5 * h, h / 6.0
     for _ in range(n):
-        k1 = derivatives(x, w_cmd, c)
+        derivatives_into(x, w_cmd, c, k1)
         if method == EULER:
-            x = x + h * k1
+            for i in range(size):
+                x[i] = x[i] + h * k1[i]
             continue
-        half = 0.5 * h
-        k2 = derivatives(x + half * k1, w_cmd, c)
-        k3 = derivatives(x + half * k2, w_cmd, c)
-        k4 = derivatives(x + h * k3, w_cmd, c)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        for i in range(size):
+            tmp[i] = x[i] + half * k1[i]
+        derivatives_into(tmp, w_cmd, c, k2)
+        for i in range(size):
+            tmp[i] = x[i] + half * k2[i]
+        derivatives_into(tmp, w_cmd, c, k3)
+        for i in range(size):
+            tmp[i] = x[i] + h * k3[i]
+        derivatives_into(tmp, w_cmd, c, k4)
+        for i in range(size):
+            x[i] = x[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
     return x
 
 

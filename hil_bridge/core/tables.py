@@ -8,6 +8,7 @@ expected.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
 import typing
@@ -86,6 +87,13 @@ def check(value: Any, meta: Mapping[str, Any], key: str, src: str) -> None:
             raise ConfigError(src, key, f"expected a value <= {meta['max']}, got {v!r}")
 
 
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    """The resolved field types of a table's dataclass (resolving them costs about a millisecond
+    a class, and a tuner builds a config per particle)."""
+    return typing.get_type_hints(cls)
+
+
 def build(cls: type, table: Mapping[str, Any], prefix: str, src: str, base: Any = None) -> Any:
     """An instance of dataclass ``cls`` from ``table``; unknown keys and bad values refused.
 
@@ -93,7 +101,7 @@ def build(cls: type, table: Mapping[str, Any], prefix: str, src: str, base: Any 
     nested table), else the class default: ``[controller.params.x] kp = 3`` changes only kp.
     """
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name not in ("parts",)}
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     for key in table:
         if key not in fields:
             allowed = ", ".join(sorted(fields)) or "no keys"
