@@ -22,7 +22,7 @@ import numpy as np
 
 from controller_node.quadrotor_kernels import cascade_step
 from controller_node.quadrotor_pid import QuadrotorCascade
-from controller_node.trajectories import pose_reference
+from controller_node.trajectories import PoseTrajectory, pose_reference
 from hil_bridge.board.converters import convert_frame
 from hil_bridge.board.plan import RX_IDEAL, RX_RAW, SAFE, ChainPlan, plan_chains
 from hil_bridge.core.compiled import finite_sum, kernel, parallel_kernel, prange
@@ -257,10 +257,15 @@ class Flown:
 
 def _qualifies(plant: Any, ctrl: Any) -> ChainPlan | None:
     """The chains' plan when this pairing can fly the run, else None."""
-    if type(plant.model) is not QuadrotorPlant or not isinstance(ctrl.law, QuadrotorCascade):
+    law = ctrl.law
+    if type(plant.model) is not QuadrotorPlant or not isinstance(law, QuadrotorCascade):
         return None
-    if law_extras(ctrl.law):
+    if law_extras(law):
         return None  # a law that records extras: the kernel does not compute them
+    cls, trajectory = type(law), type(law.trajectory)
+    if (cls.step is not QuadrotorCascade.step or cls.reference is not QuadrotorCascade.reference
+            or any(law.initial_state()) or trajectory.reference is not PoseTrajectory.reference):
+        return None  # a subclass with a step, a reference or a start of its own: flown as written
     return plan_chains(plant, ctrl)
 
 
