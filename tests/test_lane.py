@@ -12,6 +12,7 @@ import pytest
 
 from conftest import CONFIGS
 from hil_bridge import config
+from hil_bridge.analysis.summary import summarize
 from hil_bridge.core.records import controller_layout, load_record, plant_layout
 from hil_bridge.run.cores import ControllerCore, PlantCore, simulate
 from hil_bridge.run.offline import PythonLoop, offline_loop
@@ -64,6 +65,12 @@ def _records(run: Path) -> tuple[np.ndarray, np.ndarray, dict[str, object]]:
     return load_record(run / "plant").data, load_record(run / "controller").data, node
 
 
+def _summary(run: Path, cfg: config.Config) -> str:
+    """The run's summary as ``hil sim`` writes it, without the wall clock."""
+    s = summarize(run, "offline", cfg.run.control_rate_hz, cfg.run.name, cfg.hash)
+    return json.dumps({k: v for k, v in s.items() if k not in ("wall_s", "realtime_factor")}, sort_keys=True)
+
+
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_the_lane_records_what_the_python_loop_records(case: str, tmp_path: Path,
                                                        monkeypatch: pytest.MonkeyPatch) -> None:
@@ -77,6 +84,8 @@ def test_the_lane_records_what_the_python_loop_records(case: str, tmp_path: Path
     assert np.array_equal(plant_a, plant_b, equal_nan=True)
     assert np.array_equal(ctrl_a, ctrl_b, equal_nan=True)
     assert node_a == node_b  # exit, ticks and every chain statistic
+    cfg = config.load(path, ["run.duration_s=1.0", *overrides])
+    assert _summary(tmp_path / "python", cfg) == _summary(tmp_path / "lane", cfg)
     chains = node_a["chains"]
     assert isinstance(chains, dict)
     if case == "diverging":

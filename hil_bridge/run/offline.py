@@ -2,8 +2,8 @@
 
 Everything an offline run is made of is written here, and every loop that flies one uses it: the
 Python loop (:class:`PythonLoop`, behind ``hil sim`` and the tuner's one-by-one runs), the
-compiled loops a pairing offers (``pairings.sapf``'s lane, ``pairings.quadrotor``'s swarm), and
-the tuner's cost.
+compiled loops a pairing offers (``pairings.sapf``'s lane, ``pairings.quadrotor``'s lane and
+swarm), and the tuner's cost.
 
 - **Start** (the warm-up before tick 0): the generators come from the run's seed
   (:func:`node_rngs`, one stream per role); the model and the law are built with theirs
