@@ -80,7 +80,7 @@ def fly_run(plant_c: np.ndarray, mixer_c: np.ndarray, h: float, substeps: int, m
                 held[:] = wires_up[src]
             elif src == SAFE:
                 held[:] = safe_up
-            convert_frame(held, mi, up_noise[k], counts[MEASURE_IN], y)
+            convert_frame(held, mi, up_noise[k] if up_noise.shape[0] else no_noise, counts[MEASURE_IN], y)
         else:
             y[:] = wires_up[k]
         ref = pose_reference(traj_kind, traj_q, t)
@@ -119,8 +119,8 @@ def fly_run(plant_c: np.ndarray, mixer_c: np.ndarray, h: float, substeps: int, m
                 if down_mode == RX_RAW:
                     seg_u[n - 1] = wires_down[down_src[a]]
                 else:
-                    convert_frame(wires_down[down_src[a]], ci, down_noise[a], counts[COMMAND_IN],
-                                  seg_u[n - 1])
+                    noise = down_noise[a] if down_noise.shape[0] else no_noise
+                    convert_frame(wires_down[down_src[a]], ci, noise, counts[COMMAND_IN], seg_u[n - 1])
             u_now[:] = seg_u[n - 1]
         prow = prows[k]
         prow[0], prow[1], prow[2], prow[3], prow[4] = k, t, 0.0, -1.0, 0.0
@@ -205,10 +205,9 @@ class Flights:
                                                 self.counts[p])
         else:
             per_run = [self._args(p) for p in range(len(self.cores))]
-            stacked = [np.array(_padded([a[i] for a in per_run])) if isinstance(per_run[0][i], np.ndarray)
-                       else np.array([a[i] for a in per_run]) for i in range(len(per_run[0]))]
             shared = {3, 6, 12, 13, 14}  # substeps, law kind, rate, dt, ticks: one for all runs
-            args = [per_run[0][i] if i in shared else stacked[i] for i in range(len(per_run[0]))]
+            args = [per_run[0][i] if i in shared else _stacked([a[i] for a in per_run])
+                    for i in range(len(per_run[0]))]
             many(*args, self.cols, self.prows, self.crows, self.counts, self.done, self.why)
         for p, (plant, ctrl) in enumerate(self.cores):
             k, why = int(self.done[p]), int(self.why[p])
@@ -346,9 +345,18 @@ PAIRING = Pairing(swarm=simulate_swarm, lane=lane, lanes=lanes)
 """Registered in ``hil.pairings`` for the quadrotor and every cascade (PID, SC, SMC)."""
 
 
+def _stacked(values: list[Any]) -> np.ndarray:
+    """One argument of every run as one array along a new first axis: scalars, or arrays of one
+    kind, zero-padded where their lengths differ (a trajectory's parameters, a link's arrivals)."""
+    if not isinstance(values[0], np.ndarray):
+        return np.array(values)
+    if all(v.shape == values[0].shape for v in values):
+        return np.stack(values)
+    return _padded(values)
+
+
 def _padded(rows: list[np.ndarray]) -> np.ndarray:
-    """Arrays of one kind but different lengths along their first axis (a trajectory's
-    parameters, a link's arrivals) as one array, zero-padded."""
+    """Arrays of one kind but different lengths along their first axis as one array, zero-padded."""
     shape = (len(rows), max(r.shape[0] for r in rows), *rows[0].shape[1:])
     out = np.zeros(shape, dtype=rows[0].dtype)
     for i, r in enumerate(rows):

@@ -148,7 +148,10 @@ def _draw_in_order(stream: Draws | None, per_frame: int, ticks: int, converters:
 
 
 def _noise_table(bank: ConverterBank, draws: np.ndarray) -> np.ndarray:
-    """The converters' draws (one column per noisy converter) as a (uses, signals) table."""
+    """The converters' draws (one column per noisy converter) as a (uses, signals) table; no
+    rows when no converter is noisy."""
+    if draws.shape[1] == 0:
+        return np.zeros((0, len(bank.converters)))
     out = np.zeros((draws.shape[0], len(bank.converters)))
     for col, i in enumerate(i for i, d in enumerate(bank.noises) if d is not None):
         out[:, i] = draws[:, col]
@@ -172,7 +175,8 @@ class ChainPlan:
     up_src: np.ndarray
     """(ticks,) the frame the controller holds after tick k's releases, HOLD or SAFE."""
     up_noise: np.ndarray
-    """(ticks, measurements) the controller ADCs' standard normal draws (0: noiseless)."""
+    """(ticks, measurements) the controller ADCs' standard normal draws (0: noiseless; no rows
+    when none is noisy)."""
     held0: np.ndarray
     """What the controller holds before any frame came (volts), and its safe values."""
     safe_up: np.ndarray
@@ -184,7 +188,8 @@ class ChainPlan:
     down_offset: np.ndarray
     down_src: np.ndarray
     down_noise: np.ndarray
-    """Per arrival: its sub-step within the tick, the tick it was sent at, its ADCs' draws."""
+    """Per arrival: its sub-step within the tick, the tick it was sent at, its ADCs' draws (no
+    rows when none is noisy)."""
     down_missing: np.ndarray
     """(ticks,) 0: frames arrived; HOLD or SAFE: none did."""
     command_in: np.ndarray | None
@@ -249,7 +254,7 @@ def plan_chains(plant: Any, ctrl: Any) -> ChainPlan | None:
 
     # The controller board: the up link's draws, then each ADC's, every tick.
     if mi.ideal:
-        up, up_src, up_noise = None, np.zeros(ticks, dtype=np.int64), np.zeros((ticks, len(mi.specs)))
+        up, up_src, up_noise = None, np.zeros(ticks, dtype=np.int64), np.zeros((0, len(mi.specs)))
     else:
         def every_tick(values: np.ndarray, known: int) -> np.ndarray:
             return np.arange(ticks)
@@ -264,7 +269,7 @@ def plan_chains(plant: Any, ctrl: Any) -> ChainPlan | None:
         down = None
         first = np.arange(ticks + 1, dtype=np.int64)
         offset, src = np.zeros(ticks, dtype=np.int64), np.arange(ticks, dtype=np.int64)
-        down_noise, missing = np.zeros((ticks, len(ci.specs))), np.zeros(ticks, dtype=np.int64)
+        down_noise, missing = np.zeros((0, len(ci.specs))), np.zeros(ticks, dtype=np.int64)
     else:
         def arrivals(values: np.ndarray, known: int) -> np.ndarray:
             due = _link(down_spec, down_imp, values, min(ticks, known), substeps, rate).due
@@ -280,7 +285,7 @@ def plan_chains(plant: Any, ctrl: Any) -> ChainPlan | None:
         kept, at = kept[keep], at[keep]
         first = np.searchsorted(at, np.arange(ticks + 1), side="left").astype(np.int64)
         offset, src = down.due[kept] - at * substeps, kept.astype(np.int64)
-        down_noise = _noise_table(ci.bank, draws) if mode == RX_BANK else np.zeros((len(kept), len(ci.specs)))
+        down_noise = _noise_table(ci.bank, draws) if mode == RX_BANK else np.zeros((0, len(ci.specs)))
         empty = np.diff(first) == 0
         missing = np.where(empty, SAFE if down_spec.on_missing == "safe" else HOLD, 0).astype(np.int64)
 
