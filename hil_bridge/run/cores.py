@@ -282,8 +282,9 @@ def simulate_many(cfgs: Sequence[Config], out_dirs: Sequence[Path]) -> list[Outc
     loops = fused.lanes(cores)
     if loops is None:
         return None
-    return [_simulate(c, d, plant, ctrl, loop)
-            for c, d, (plant, ctrl), loop in zip(cfgs, out_dirs, cores, loops)]
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(len(os.sched_getaffinity(0))) as pool:  # the writes wait on the disk
+        return list(pool.map(_simulate, cfgs, out_dirs, *zip(*cores), loops))
 
 
 def _simulate(cfg: Config, out_dir: Path, plant: PlantCore, ctrl: ControllerCore, loop: Loop) -> Outcome:

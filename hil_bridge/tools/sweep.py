@@ -18,6 +18,7 @@ import itertools
 import json
 import math
 import multiprocessing
+import os
 import shutil
 import signal
 import sys
@@ -245,13 +246,15 @@ def run_batch(tasks: Sequence[Task]) -> list[dict[str, Any]] | None:
         write_config(cfg, d)
     if simulate_many(cfgs, dirs) is None:
         return None
-    rows = []
-    for t, c, d in zip(tasks, cfgs, dirs):
+    def row(t: Task, c: config.Config, d: Path) -> dict[str, Any]:
         try:
-            rows.append(task_row(t, d, summarize(d, "offline", c.run.control_rate_hz, c.run.name, c.hash)))
+            return task_row(t, d, summarize(d, "offline", c.run.control_rate_hz, c.run.name, c.hash))
         except Exception as exc:
-            rows.append(failed_row(t, exc))
-    return rows
+            return failed_row(t, exc)
+
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(len(os.sched_getaffinity(0))) as pool:  # reading records waits on the disk
+        return list(pool.map(row, tasks, cfgs, dirs))
 
 
 def _ignore_sigint() -> None:
