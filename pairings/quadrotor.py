@@ -8,9 +8,10 @@ nodes call tick by tick, in the same order, and with its board chains planned ah
 (:mod:`hil_bridge.board.plan`: every seeded draw taken in Python from the chains' own generators,
 the conversions done by the kernel the chains call), so that its records equal the ordinary
 loop's bit for bit (``tests/test_tune.py`` and ``tests/test_lane.py`` check this). :func:`fly_swarm`
-flies many on the machine's cores (``prange``, one run per iteration). A bench qualifies when
+flies many on the machine's cores (``prange``, one run per iteration). A run qualifies when
 :func:`hil_bridge.board.plan.plan_chains` covers its chains (converters with noise, constant
-delays, uniform or normal jitter, loss without jitter); any other is flown by the ordinary loop.
+delays, uniform or normal jitter, loss without jitter) and it has no ``[[faults]]``; any other
+is flown by the ordinary loop.
 """
 
 from __future__ import annotations
@@ -261,6 +262,8 @@ def _qualifies(plant: Any, ctrl: Any) -> ChainPlan | None:
         return None
     if law_extras(law):
         return None  # a law that records extras: the kernel does not compute them
+    if plant.faults or ctrl.faults:
+        return None  # ``[[faults]]``: scheduled in Python, tick by tick
     cls, trajectory = type(law), type(law.trajectory)
     if (cls.step is not QuadrotorCascade.step or cls.reference is not QuadrotorCascade.reference
             or any(law.initial_state()) or trajectory.reference is not PoseTrajectory.reference):

@@ -125,6 +125,8 @@ def test_a_swarm_flies_what_the_python_loop_records(case: str, tmp_path: Path,
     ['link.up.loss="random"', "link.up.loss_p=0.1"],  # loss with jitter: the jitter's draws follow it
     ["measure.signals.x.noise_std=0.01"],
     ['command.signals.U1.output="esc"'],
+    ['faults=[{kind = "link", direction = "up", start_tick = 20, end_tick = 40}]'],
+    ['faults=[{kind = "motor", motor = 2, efficiency = 0.6, start_s = 0.02, end_s = 0.05}]'],
 ])
 def test_a_bench_the_plan_does_not_cover_is_flown_by_the_python_loop(overrides: list[str]) -> None:
     from pairings.quadrotor import simulate_swarm

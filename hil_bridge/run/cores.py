@@ -266,8 +266,7 @@ def simulate(cfg: Config, out_dir: Path) -> Outcome:
     """The offline run (:mod:`hil_bridge.run.offline`) with its records: the compiled loop a
     pairing registers for the plant and the law when it knows the run's chains, else the
     Python loop; both record the same rows."""
-    plant, ctrl = PlantCore(cfg), ControllerCore(cfg)
-    return _simulate(cfg, out_dir, plant, ctrl, offline_loop(plant, ctrl))
+    return _simulate(cfg, out_dir, PlantCore(cfg), ControllerCore(cfg), None)
 
 
 def simulate_many(cfgs: Sequence[Config], out_dirs: Sequence[Path]) -> list[Outcome] | None:
@@ -287,14 +286,16 @@ def simulate_many(cfgs: Sequence[Config], out_dirs: Sequence[Path]) -> list[Outc
         return list(pool.map(_simulate, cfgs, out_dirs, *zip(*cores), loops))
 
 
-def _simulate(cfg: Config, out_dir: Path, plant: PlantCore, ctrl: ControllerCore, loop: Loop) -> Outcome:
-    """:func:`simulate` with its cores and loop made."""
+def _simulate(cfg: Config, out_dir: Path, plant: PlantCore, ctrl: ControllerCore,
+              loop: Loop | None) -> Outcome:
+    """:func:`simulate` with its cores made, and its loop (None: :func:`offline_loop`'s)."""
     model = plant.model
     prec = Recorder(out_dir / "plant", plant.columns, PLANT_TIMING, plant.groups)
     crec = Recorder(out_dir / "controller", ctrl.columns, CONTROLLER_TIMING, ctrl.groups)
     out = Outcome("offline")
     events = EventLog(out_dir / "events.jsonl", "offline")
-    loop = offline_loop(plant, ctrl, lambda e: events.emit(**e))
+    if loop is None:
+        loop = offline_loop(plant, ctrl, lambda e: events.emit(**e))
 
     def write(prows: np.ndarray, crows: np.ndarray) -> None:
         prec.write_block(prows)
