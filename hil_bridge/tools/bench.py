@@ -240,9 +240,10 @@ def tuning_seconds() -> tuple[float, int, int]:
 
 def scheduler_rates(runs: int, sim_s: float) -> dict[str, float]:
     """Runs per second of a delay sweep's offline runs (the quadrotor, ``sim_s`` each) over the
-    local process pool of 2 and over a Dask LocalCluster of 2 worker processes (``--scheduler
-    local:2``), each warmed up by one batch first; the cluster's start-up; and Dask's per-task
-    overhead, from no-op tasks (seconds per task, 2 workers)."""
+    local process pool of 2 (one run per task, not flown together) and over a Dask LocalCluster
+    of 2 worker processes (``--scheduler local:2``), each warmed up by one batch first; the
+    cluster's start-up; and Dask's per-task overhead, from no-op tasks (seconds per task, 2
+    workers)."""
     from hil_bridge.tools.scheduler import DaskRunner
     from hil_bridge.tools.sweep import Axis, Runner, SweepSpec, resolve_axes, tasks_of
     spec = resolve_axes(SweepSpec((str(CONFIG),), (Axis("link.up.delay_s", tuple(
@@ -253,7 +254,7 @@ def scheduler_rates(runs: int, sim_s: float) -> dict[str, float]:
         t0 = time.perf_counter()
         dask = DaskRunner("local:2")
         out["start_s"] = time.perf_counter() - t0
-        for name, runner in (("pool", Runner(2)), ("dask", dask)):
+        for name, runner in (("pool", Runner(2, batch=False)), ("dask", dask)):  # both: a task a run
             with runner:
                 runner.run(tasks[:2], lambda row: None)
                 t0 = time.perf_counter()

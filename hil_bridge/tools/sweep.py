@@ -266,8 +266,11 @@ class Runner:
     kept for every later batch: a worker loads the compiled loops once), runs over two processes
     one at a time in this process."""
 
-    def __init__(self, workers: int) -> None:
+    def __init__(self, workers: int, batch: bool = True) -> None:
         self.workers = workers
+        self.batch = batch
+        """Fly the points of one config together where a pairing can (False: one run per task, as
+        a scheduler runs them; the bench compares the two)."""
         self.pool: Any = None
 
     def __enter__(self) -> Runner:
@@ -281,7 +284,7 @@ class Runner:
         rows already given to ``on_row`` are all that finished). With more than one worker,
         offline points of one config are flown together in compiled calls on ``workers`` threads
         where a pairing can (:func:`run_batch`); the others run over the pool."""
-        if self.workers > 1 and len(tasks) > 1 and tasks[0].how == "offline":
+        if self.batch and self.workers > 1 and len(tasks) > 1 and tasks[0].how == "offline":
             tasks = self._batched(tasks, on_row)
         if self.workers <= 1 or not tasks or tasks[0].how != "offline" or (len(tasks) == 1 and not self.pool):
             for t in tasks:
