@@ -84,6 +84,9 @@ def _check_link(args: argparse.Namespace, cfg: Config, endpoint: str, roles: Seq
 def cmd_run(args: argparse.Namespace) -> int:
     from hil_bridge.run.launcher import launch, new_run_dir
     cfg = _load(args, [f"run.mode={args.mode!r}"] if args.mode else [])
+    if cfg.link.transport == "ardupilot":
+        raise ConfigError(cfg.source, "link.transport", "expected zmq, unix or mavlink for `hil run`: with "
+                          "\"ardupilot\", ArduPilot is the controller (`hil ardupilot CONFIG --ardupilot DIR`)")
     _check_link(args, cfg, cfg.link.endpoint, ("plant", "controller"))
     return launch(cfg, new_run_dir(cfg, args.out))
 
@@ -112,7 +115,13 @@ def _node(args: argparse.Namespace, role: str) -> int:
     cpu = args.cpu if args.cpu is not None else node_cfg.cpu
     if not args.quiet:
         print(f"{role}: {'binding' if role == 'plant' else 'connecting to'} {endpoint}", flush=True)
-    if cfg.link.transport == "mavlink":
+    if cfg.link.transport == "ardupilot":
+        if role != "plant":
+            raise ConfigError(cfg.source, "link.transport", "expected zmq, unix or mavlink for `hil controller`: "
+                              "ArduPilot's JSON backend is served by the plant (`hil plant`, `hil ardupilot`)")
+        from hil_bridge.run import ardupilot
+        run = ardupilot.run_plant
+    elif cfg.link.transport == "mavlink":
         from hil_bridge.run import px4
         run = px4.run_plant if role == "plant" else px4.run_controller
     else:

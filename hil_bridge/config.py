@@ -33,6 +33,7 @@ from hil_bridge.core import protocols, registry
 from hil_bridge.core.constants import MODES
 from hil_bridge.core.errors import ConfigError
 from hil_bridge.core.protocols import (
+    ArduPilotPlant,
     ChecksConfig,
     ControlLaw,
     MotorFaults,
@@ -300,6 +301,8 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         raise ConfigError(src, "link.endpoint", f"expected auto, {problem}; got {link.endpoint!r}")
     if link.transport == "mavlink":
         _check_px4_pair(plant, controller, src)
+    if link.transport == "ardupilot":
+        _check_ardupilot(run, plant, src)
     if link.busy_poll:
         if link.transport != "unix":
             raise ConfigError(src, "link.busy_poll", "expected false: busy polling is for transport = "
@@ -428,6 +431,19 @@ def _check_px4_pair(plant: PlantSection, controller: ControllerSection, src: str
         raise ConfigError(src, "controller.law", f"expected a law that can fly PX4's side (such as "
                           f"quadrotor_pid) for transport = \"mavlink\", got {controller.law!r}, which has "
                           f"no {', '.join(lacks)} (hil_bridge.core.protocols.Px4Law)")
+
+
+def _check_ardupilot(run: RunSection, plant: PlantSection, src: str) -> None:
+    """ArduPilot's JSON backend is served by the plant (:class:`~hil_bridge.core.protocols.ArduPilotPlant`),
+    and ArduPilot sets the pace (its ``--speedup``): the plant steps once per frame."""
+    lacks = protocols.lacks(plant.cls, ArduPilotPlant)
+    if lacks:
+        raise ConfigError(src, "plant.model", f"expected a plant that serves ArduPilot (with ardupilot_state, "
+                          f"such as multirotor) for transport = \"ardupilot\", got {plant.model!r}, which has "
+                          f"no {', '.join(lacks)} (hil_bridge.core.protocols.ArduPilotPlant)")
+    if run.mode != "lockstep":
+        raise ConfigError(src, "run.mode", "expected \"lockstep\" for transport = \"ardupilot\": the plant "
+                          f"steps once per ArduPilot frame and ArduPilot paces itself (--speedup), got {run.mode!r}")
 
 
 def _check_security(link: LinkSection, src: str) -> None:

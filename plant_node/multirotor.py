@@ -24,18 +24,27 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from hil_bridge.core.airframes import GeoOrigin, Px4Vehicle, RotorAirframe, RotorMixer, px4_motor_order
+from hil_bridge.core.airframes import (
+    ARDUPILOT_QUAD,
+    GeoOrigin,
+    Px4Vehicle,
+    RotorAirframe,
+    RotorMixer,
+    ardupilot_motor_order,
+    px4_motor_order,
+)
 from hil_bridge.core.compiled import kernel
 from hil_bridge.core.constants import GRAVITY_M_S2
 from hil_bridge.core.coordinates import (
     ENU_TO_NED,
     FLU_TO_FRD,
     body_rates,
+    enu_to_ned,
     flu_to_frd,
     quaternion_wxyz,
     rotation_zyx,
 )
-from hil_bridge.core.protocols import ConfigTypes, Parts, Px4Sample
+from hil_bridge.core.protocols import ArduPilotState, ConfigTypes, Parts, Px4Sample
 from hil_bridge.core.signals import SignalTable
 from plant_node.integrators import INTEGRATORS, Derivatives
 from plant_node.px4_sensors import Home, Px4Sensors, SensorNoise, gps_fields, specific_force_frd
@@ -204,6 +213,38 @@ class Px4Spec:
     gps_rate_hz: float = field(default=10.0, metadata={"min_exclusive": 0.0})
 
 
+@dataclass(frozen=True)
+class ArduPilotSpec:
+    """How ArduPilot's servo outputs drive the rotors, over its JSON physics backend. The defaults
+    are those of ArduPilot's own SITL motor (libraries/SITL/SIM_Motor.cpp) and of its stock
+    copter parameters (MOT_PWM_MIN/MAX, MOT_SPIN_MIN/MAX, MOT_THST_EXPO): a PWM value becomes a
+    throttle ``c`` in [0, 1] between the spin-min and spin-max points, and the rotor's thrust is
+    ``F_max ((1 - expo) c + expo c^2)``, so ArduPilot's thrust linearisation fits the plant."""
+
+    frame: str = field(default="plus", metadata={"choices": tuple(ARDUPILOT_QUAD)})
+    """ArduPilot's FRAME_TYPE for FRAME_CLASS 1 (quad): ``plus`` (0, the stock copter.parm's) or
+    ``x`` (1). Says which of our rotors is which servo output (by the direction of its arm)."""
+    pwm_min_us: float = field(default=1000.0, metadata=POS)
+    pwm_max_us: float = field(default=2000.0, metadata=POS)
+    spin_min: float = field(default=0.15, metadata={"min": 0.0, "max": 1.0})
+    spin_max: float = field(default=0.95, metadata={"min": 0.0, "max": 1.0})
+    thrust_expo: float = field(default=0.65, metadata={"min": 0.0, "max": 1.0})
+    gyro_noise_rad_s: float = field(default=0.0, metadata=NONNEG)
+    """White noise on each gyro sample (standard deviation); ArduPilot's SITL adds its own."""
+    accel_noise_m_s2: float = field(default=0.0, metadata=NONNEG)
+
+    def throttle(self, pwm_us: float) -> float:
+        """ArduPilot's throttle ``c`` in [0, 1] for a PWM value (SIM_Motor's pwm_to_command)."""
+        span = self.pwm_max_us - self.pwm_min_us
+        low, high = self.pwm_min_us + self.spin_min * span, self.pwm_min_us + self.spin_max * span
+        return min(max((pwm_us - low) / (high - low), 0.0), 1.0)
+
+    def speed_command(self, pwm_us: float) -> float:
+        """The normalised rotor-speed command whose thrust ArduPilot's expo curve gives for ``pwm_us``."""
+        c = self.throttle(pwm_us)
+        return math.sqrt((1.0 - self.thrust_expo) * c + self.thrust_expo * c * c)
+
+
 class MultirotorPlant:
     """Four rotors in any layout, commanded one by one with normalised commands."""
 
@@ -217,13 +258,15 @@ class MultirotorPlant:
 
     @classmethod
     def config_types(cls, raw: Mapping[str, Any]) -> ConfigTypes:
-        return {"params": MultirotorParams, "initial": MultirotorInitial, "px4": Px4Spec}
+        return {"params": MultirotorParams, "initial": MultirotorInitial, "px4": Px4Spec,
+                "ardupilot": ArduPilotSpec}
 
     def __init__(self, parts: Mapping[str, Any], dt_s: float, substeps: int,
                  rng: np.random.Generator) -> None:
         self.params: MultirotorParams = parts["params"]
         self.initial: MultirotorInitial = parts["initial"]
         self.px4: Px4Spec = parts["px4"]
+        self.ardupilot: ArduPilotSpec = parts.get("ardupilot", ArduPilotSpec())
         self.dt_s, self.substeps, self.h = dt_s, substeps, dt_s / substeps
         self._c = kernel_coefficients(self.params)
         self._w_scale = [1.0] * 4  # each rotor's share of its commanded speed (MotorFaults)
@@ -232,6 +275,7 @@ class MultirotorPlant:
         self._rng = rng
         self._sensors: Px4Sensors | None = None  # built on first use: the field model takes a moment
         self._motor_order: list[int] | None = None
+        self._ardupilot_order: list[int] | None = None
 
     @property
     def motor_order(self) -> list[int]:
@@ -290,6 +334,42 @@ class MultirotorPlant:
             "accel_frd_mg": tuple(round(a / GRAVITY_M_S2 * 1000) for a in sf),
         }
 
+    # -- ArduPilot's JSON physics backend (hil_bridge.core.protocols.ArduPilotPlant) -------------
+
+    @property
+    def ardupilot_order(self) -> list[int]:
+        """Our rotor index for each ArduPilot motor (servo output); ValueError for another layout."""
+        if self._ardupilot_order is None:
+            p = self.params
+            self._ardupilot_order = ardupilot_motor_order(p.rotor_x_m, p.rotor_y_m, p.rotor_yaw_sign,
+                                                          self.ardupilot.frame)
+        return self._ardupilot_order
+
+    def from_ardupilot(self, pwm_us: Sequence[int]) -> list[float]:
+        """Servo outputs 1-4 (PWM, microseconds) as our rotors' speed commands; the rest unused."""
+        u = [0.0] * 4
+        for servo, rotor in enumerate(self.ardupilot_order):
+            u[rotor] = self.ardupilot.speed_command(float(pwm_us[servo]))
+        return u
+
+    def ardupilot_state(self, x: Sequence[float], u: Sequence[float]) -> ArduPilotState:
+        """IMU, position, velocity and attitude in NED and body FRD, for state ``x`` under ``u``."""
+        accel_enu = derivatives_kernel(np.asarray(x, float), np.asarray(self.rotor_commands(u), float),
+                                       self._c)[6:9].tolist()
+        if self.params.ground_contact and x[2] <= 0.0 and accel_enu[2] < 0.0:
+            accel_enu = [0.0, 0.0, 0.0]  # resting on the ground
+        gyro = flu_to_frd(body_rates(x[3], x[4], x[9], x[10], x[11]))
+        accel = specific_force_frd(accel_enu, x[3], x[4], x[5])
+        a = self.ardupilot
+        if a.gyro_noise_rad_s:
+            gyro = tuple(float(g) for g in gyro + a.gyro_noise_rad_s * self._rng.standard_normal(3))
+        if a.accel_noise_m_s2:
+            accel = tuple(float(f) for f in accel + a.accel_noise_m_s2 * self._rng.standard_normal(3))
+        r_ned_frd = ENU_TO_NED @ rotation_zyx(x[3], x[4], x[5]) @ FLU_TO_FRD
+        return {"gyro": (gyro[0], gyro[1], gyro[2]), "accel_body": (accel[0], accel[1], accel[2]),
+                "position": enu_to_ned(x[0:3]), "velocity": enu_to_ned(x[6:9]),
+                "quaternion": quaternion_wxyz(r_ned_frd)}
+
     def rotor_commands(self, u: Sequence[float]) -> list[float]:
         """Commanded rotor speeds (rad/s): the normalised commands, clipped to [0, 1], times w_max."""
         w_max = self.params.rotor_speed_max_rad_s
@@ -326,9 +406,10 @@ class MultirotorPlant:
 
 
 if TYPE_CHECKING:  # mypy holds the classes to the plugin contract (hil_bridge.core.protocols)
-    from hil_bridge.core.protocols import MotorFaults, PlantModel, Px4Plant, SensorFaults
+    from hil_bridge.core.protocols import ArduPilotPlant, MotorFaults, PlantModel, Px4Plant, SensorFaults
 
     _plant: type[PlantModel] = MultirotorPlant
     _px4: type[Px4Plant] = MultirotorPlant
     _motors: type[MotorFaults] = MultirotorPlant
     _sensors: type[SensorFaults] = MultirotorPlant
+    _ardupilot: type[ArduPilotPlant] = MultirotorPlant

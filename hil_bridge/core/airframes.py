@@ -1,5 +1,5 @@
-"""What the autopilots assume of an airframe: where PX4 puts each motor, which of a plant's rotors
-is which PX4 motor, and how a body wrench is shared out among the rotors. A plant that serves PX4
+"""What the autopilots assume of an airframe: where PX4 and ArduPilot put each motor, which of a
+plant's rotors is which autopilot motor, and how a body wrench is shared out among the rotors. A plant that serves PX4
 answers from its own geometry with these (:meth:`hil_bridge.core.protocols.Px4Plant.px4_vehicle`);
 the bridge names no rotor and no parameter of any plant."""
 
@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hil_bridge.core.coordinates import frd_to_flu
+from hil_bridge.core.coordinates import flu_to_frd, frd_to_flu
 
 # PX4's quadrotor-x allocation for the Iris (airframe 10016), body FRD: (x, y, moment coefficient);
 # a positive moment coefficient is a counter-clockwise rotor (shared/reference/mavlink-px4.md).
@@ -35,6 +35,42 @@ def px4_motor_order(rotor_x_m: Sequence[float], rotor_y_m: Sequence[float], roto
                  and rotor_yaw_sign[j] == sign]
         if len(match) != 1:
             raise ValueError(f"PX4 motor {i + 1} at FRD ({x_frd}, {y_frd}) has no single counterpart in "
+                             "plant.params.rotor_x_m / rotor_y_m / rotor_yaw_sign")
+        order.append(match[0])
+    return order
+
+
+# ArduPilot's quadrotor motor tables (libraries/AP_Motors/AP_MotorsMatrix.cpp, and the same in its
+# SITL, libraries/SITL/SIM_Frame.cpp): (arm angle clockwise from the nose in degrees, yaw factor),
+# motor 1 first; yaw factor +1 is a counter-clockwise rotor (AP_MOTORS_MATRIX_YAW_FACTOR_CCW).
+ARDUPILOT_QUAD: dict[str, tuple[tuple[float, float], ...]] = {
+    "plus": ((90.0, 1.0), (-90.0, 1.0), (0.0, -1.0), (180.0, -1.0)),  # FRAME_TYPE 0, copter.parm's
+    "x": ((45.0, 1.0), (-135.0, 1.0), (-45.0, -1.0), (135.0, -1.0)),  # FRAME_TYPE 1
+}
+"""FRAME_CLASS 1 (quad). Plus: 1 right, 2 left (both counter-clockwise), 3 front, 4 back (clockwise).
+X: 1 front right, 2 back left (counter-clockwise), 3 front left, 4 back right (clockwise): the
+same numbering as PX4's quad X (PX4_QUAD_X_IRIS), on a square frame."""
+
+
+def ardupilot_motor_order(rotor_x_m: Sequence[float], rotor_y_m: Sequence[float],
+                          rotor_yaw_sign: Sequence[float], frame: str) -> list[int]:
+    """For each ArduPilot motor (servo output 1..4), the index of our rotor on its arm turning its
+    way. ArduPilot's tables give directions only (its mixer assumes a symmetric frame), so a rotor
+    matches by the direction of its arm (within 1 degree) and its sense of rotation. Rotors are in
+    body FLU, yaw sign +1 for a clockwise rotor. ValueError if a motor has no single counterpart."""
+    order = []
+    for i, (angle_deg, yaw_factor) in enumerate(ARDUPILOT_QUAD[frame]):
+        sign = -yaw_factor  # counter-clockwise (+1 in ArduPilot's table) is -1 here
+        match = []
+        for j in range(len(rotor_x_m)):
+            x_frd, y_frd, _ = flu_to_frd((rotor_x_m[j], rotor_y_m[j], 0.0))
+            arm_deg = math.degrees(math.atan2(y_frd, x_frd))
+            off = (arm_deg - angle_deg + 180.0) % 360.0 - 180.0
+            if abs(off) < 1.0 and math.hypot(x_frd, y_frd) > 0.0 and rotor_yaw_sign[j] == sign:
+                match.append(j)
+        if len(match) != 1:
+            raise ValueError(f"ArduPilot motor {i + 1} of a quad {frame} ({angle_deg:g} degrees from the nose, "
+                             f"{'counter-' if yaw_factor > 0 else ''}clockwise) has no single counterpart in "
                              "plant.params.rotor_x_m / rotor_y_m / rotor_yaw_sign")
         order.append(match[0])
     return order

@@ -25,6 +25,7 @@ protocol                  on      what the bridge does with it
 :class:`Plots`            plant   ``plots(plant, ctrl, summary, run_dir)``: figures of ``hil report``
 :class:`Px4Plant`         plant   serve PX4's simulator interface (``transport = "mavlink"``)
 :class:`Px4Law`           law     play the autopilot's part against a :class:`Px4Plant`
+:class:`ArduPilotPlant`   plant   serve ArduPilot's JSON physics backend (``transport = "ardupilot"``)
 :class:`OperatingRef`     law     ``operating_reference()``: the constant reference ``hil linear``
                                   linearises about (else the reference at t = 0, held)
 :class:`SmoothPart`       law     ``smooth_equivalent()``: the same law without its terms that have no
@@ -266,6 +267,36 @@ class Px4Plant(Protocol):
         ...
 
 
+class ArduPilotState(TypedDict):
+    """What a plant sends ArduPilot's JSON backend for one frame (the timestamp aside), in its
+    frames (NED, body FRD) and units (libraries/SITL/examples/JSON/readme.md in ArduPilot)."""
+
+    gyro: tuple[float, float, float]
+    """Body rates, FRD (rad/s)."""
+    accel_body: tuple[float, float, float]
+    """Specific force, body FRD (m/s^2): about (0, 0, -9.81) at rest."""
+    position: tuple[float, float, float]
+    """North, east, down from the local origin, ArduPilot's home (m)."""
+    velocity: tuple[float, float, float]
+    """North, east, down (m/s)."""
+    quaternion: tuple[float, float, float, float]
+    """Attitude, body FRD in NED, (w, x, y, z)."""
+
+
+class ArduPilotPlant(Protocol):
+    """A plant that serves ArduPilot's JSON physics backend (:mod:`hil_bridge.run.ardupilot`):
+    ArduPilot's servo outputs in, its state out, one frame at a time."""
+
+    def ardupilot_state(self, x: Sequence[float], u: Sequence[float]) -> ArduPilotState:
+        """The state ArduPilot reads for plant state ``x`` under input ``u``."""
+        ...
+
+    def from_ardupilot(self, pwm_us: Sequence[int]) -> list[float]:
+        """ArduPilot's servo outputs (PWM in microseconds, servo 1 first; 16 or 32 of them) as this
+        plant's inputs. Any value a packet can carry (0 to 65535) must be taken."""
+        ...
+
+
 class VehicleTruth(NamedTuple):
     """A vehicle's ground truth as PX4's HIL_STATE_QUATERNION carries it, in our frames."""
 
@@ -394,7 +425,8 @@ def lacks(obj: object, protocol: type) -> list[str]:
 
 
 OPTIONAL: dict[str, tuple[type, ...]] = {
-    "plant": (ChecksConfig, AdvancesTimeline, Summarizes, Plots, Px4Plant, MotorFaults, SensorFaults),
+    "plant": (ChecksConfig, AdvancesTimeline, Summarizes, Plots, Px4Plant, MotorFaults, SensorFaults,
+              ArduPilotPlant),
     "law": (ChecksConfig, RecordsExtras, Px4Law, OperatingRef, SmoothPart),
 }
 """The optional hooks of each kind of plugin (the table in this module's docstring)."""

@@ -2,7 +2,8 @@
 
 - ``zmq``: ``ipc://PATH`` or ``tcp://HOST:PORT``;
 - ``unix``: ``unix://PATH`` (a packet socket);
-- ``mavlink``: pymavlink's connection strings, :data:`GRAMMAR`.
+- ``mavlink``: pymavlink's connection strings, :data:`GRAMMAR`;
+- ``ardupilot``: ``udpin:HOST:PORT`` (ArduPilot's JSON backend sends to it).
 """
 
 from __future__ import annotations
@@ -94,6 +95,13 @@ def endpoint_problem(transport: str, endpoint: str) -> str | None:
         except EndpointError:
             return GRAMMAR
         return None
+    if transport == "ardupilot":
+        try:
+            kind = parse_address(endpoint).kind
+        except EndpointError:
+            kind = ""
+        return None if kind == "udpin" else 'udpin:HOST:PORT (a port in 1-65535) for transport = "ardupilot"'
+
     if transport == "unix":
         return None if unix_path(endpoint) else 'unix://PATH for transport = "unix"'
     if endpoint.startswith("ipc://") and len(endpoint) > len("ipc://"):

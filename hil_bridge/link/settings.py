@@ -9,10 +9,11 @@ from hil_bridge.board.impair import ImpairmentSpec
 
 @dataclass(frozen=True)
 class LinkSection:
-    transport: str = field(default="zmq", metadata={"choices": ("zmq", "unix", "mavlink")})
+    transport: str = field(default="zmq", metadata={"choices": ("zmq", "unix", "mavlink", "ardupilot")})
     """``zmq``: our frames over ZeroMQ (one machine or two); ``unix``: our frames over a
     Unix-domain socket (one machine, the fastest exchange); ``mavlink``: PX4's simulator
-    interface (the plant listens on TCP)."""
+    interface (the plant listens on TCP); ``ardupilot``: ArduPilot's JSON physics backend (the
+    plant listens on UDP, ``udpin:HOST:PORT``)."""
     endpoint: str = "auto"
     """The endpoint the plant binds and the controller connects to; ``auto`` picks a private path
     per run (for ``hil run``), or ``ipc:///tmp/hil-<run.name>.sock`` (``unix://`` and ``.unix``

@@ -73,6 +73,12 @@ def write_config(cfg: Config, run_dir: Path) -> Path:
 def auto_endpoint(cfg: Config, private: bool) -> str:
     if cfg.link.endpoint != "auto":
         return cfg.link.endpoint
+    if cfg.link.transport == "ardupilot":  # ArduPilot's JSON port for a lone plant (instance 0)
+        if not private:
+            return "udpin:127.0.0.1:9002"
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.bind(("127.0.0.1", 0))
+            return f"udpin:127.0.0.1:{probe.getsockname()[1]}"
     if cfg.link.transport == "mavlink":  # PX4's port for a lone plant; a free loopback port for hil run
         if not private:
             return "tcp:127.0.0.1:4560"

@@ -1,0 +1,228 @@
+"""ArduPilot's JSON physics backend without ArduPilot: the wire, the airframe, and the plant node
+against a UDP peer of our own on loopback that speaks as ArduPilot does."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import socket
+import struct
+import subprocess
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import CONFIGS, Processes, events, outcome, wait_for
+from hil_bridge.core.airframes import ardupilot_motor_order
+from hil_bridge.core.constants import GRAVITY_M_S2
+from hil_bridge.core.records import load_record
+from hil_bridge.link.ardupilot_json import MAGIC_16, MAGIC_32, FrameCounter, encode_state, parse_servo
+from plant_node.multirotor import ArduPilotSpec, MultirotorInitial, MultirotorParams, MultirotorPlant, Px4Spec
+
+AP = CONFIGS / "ardupilot-sitl.toml"
+RATE = 1200
+
+
+def servo(count: int, pwm: int = 1000, magic: int = MAGIC_16, rate: int = RATE) -> bytes:
+    channels = 32 if magic == MAGIC_32 else 16
+    return struct.pack(f"<HHI{channels}H", magic, rate, count, *([pwm] * 4 + [0] * (channels - 4)))
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def ap_plant(cfg: str = "ardupilot-sitl.toml") -> MultirotorPlant:
+    """The config's airframe, built as the node builds it."""
+    from hil_bridge import config
+    c = config.load(CONFIGS / cfg, [])
+    return MultirotorPlant(c.plant.parts, c.dt_s, c.substeps, np.random.default_rng(0))
+
+
+def test_servo_packets_are_read_and_bad_ones_counted() -> None:
+    counters: Counter[str] = Counter()
+    p16 = parse_servo(servo(7, 1500), counters)
+    assert p16 is not None and len(servo(7)) == 40
+    assert (p16.frame_rate_hz, p16.frame_count, p16.pwm_us[:5]) == (RATE, 7, (1500, 1500, 1500, 1500, 0))
+    p32 = parse_servo(servo(8, 1200, MAGIC_32), counters)
+    assert p32 is not None and len(p32.pwm_us) == 32 and p32.frame_count == 8
+    assert parse_servo(b"\x1a\x48" * 3, counters) is None  # bad_length
+    assert parse_servo(struct.pack("<HHI16H", 1234, RATE, 1, *[0] * 16), counters) is None  # bad_magic
+    assert parse_servo(struct.pack("<HHI32H", MAGIC_16, RATE, 1, *[0] * 32), counters) is None  # 16's magic, 72 B
+    assert counters == {"bad_length": 1, "bad_magic": 2}
+
+
+def test_frame_counts_sorted_into_new_repeated_stale_and_lost() -> None:
+    counters: Counter[str] = Counter()
+    f = FrameCounter(counters)
+    assert [f.classify(n) for n in (0, 0, 1, 4, 2, 5)] == ["new", "repeat", "new", "new", "stale", "new"]
+    assert counters == {"repeated": 1, "lost": 2, "stale": 1}
+
+
+def test_state_line_is_what_ardupilots_parser_reads() -> None:
+    """SIM_JSON.cpp finds ``"key":`` with strstr and reads ``[%f, %f, %f]`` right after it, in
+    the last line between two newlines: compact JSON, framed by newlines, every field there."""
+    plant = ap_plant()
+    x = [3.0, -2.0, 5.0, 0.1, -0.2, 1.0, 1.5, -0.5, 0.3, 0.05, -0.04, 0.2] + [600.0] * 4
+    line = encode_state(12.5, plant.ardupilot_state(x, [0.6] * 4))
+    assert line.startswith(b"\n") and line.endswith(b"\n") and line.count(b"\n") == 2
+    text = line.decode().strip()
+    num = r"-?\d+(\.\d+)?(e-?\d+)?"
+    for key, n in (("gyro", 3), ("accel_body", 3), ("position", 3), ("velocity", 3), ("quaternion", 4)):
+        assert re.search(rf'"{key}":\[{",".join([num] * n)}\]', text), key
+    assert re.search(rf'"timestamp":{num}', text)
+    body = json.loads(text)
+    assert body["timestamp"] == 12.5
+    assert body["position"] == pytest.approx([-2.0, 3.0, -5.0])  # ENU (3, -2, 5) is NED (-2, 3, -5)
+    assert body["velocity"] == pytest.approx([-0.5, 1.5, -0.3])
+    w, qx, qy, qz = body["quaternion"]
+    assert w * w + qx * qx + qy * qy + qz * qz == pytest.approx(1.0)
+
+
+def test_at_rest_the_imu_reads_gravity_up_and_no_rotation() -> None:
+    plant = ap_plant()
+    s = plant.ardupilot_state(plant.initial_state(), plant.safe_input())
+    assert s["accel_body"] == pytest.approx((0.0, 0.0, -GRAVITY_M_S2))
+    assert s["gyro"] == pytest.approx((0.0, 0.0, 0.0)) and s["position"] == pytest.approx((0.0, 0.0, 0.0))
+    # facing north (psi = pi/2 in ENU) is ArduPilot's yaw 0: the identity quaternion
+    x = plant.initial_state()
+    x[5] = math.pi / 2
+    assert plant.ardupilot_state(x, plant.safe_input())["quaternion"] == pytest.approx((1.0, 0.0, 0.0, 0.0))
+
+
+def test_motor_order_follows_ardupilots_tables() -> None:
+    # "+": 1 right, 2 left (counter-clockwise, -1 here), 3 front, 4 back (clockwise)
+    plus = ardupilot_motor_order((0.0, 0.0, 0.35, -0.35), (-0.35, 0.35, 0.0, 0.0), (-1, -1, 1, 1), "plus")
+    assert plus == [0, 1, 2, 3]
+    # the Iris in PX4's order, which is ArduPilot's quad X numbering too (arms not at 45 degrees: by direction)
+    p = MultirotorParams()
+    iris = [(math.degrees(math.atan2(-y, x))) for x, y in zip(p.rotor_x_m, p.rotor_y_m)]
+    assert all(abs(abs(a) % 90 - 45) > 1 for a in iris)  # the Iris is not square: no match
+    with pytest.raises(ValueError, match="motor 1 of a quad x"):
+        ardupilot_motor_order(p.rotor_x_m, p.rotor_y_m, p.rotor_yaw_sign, "x")
+    r = 0.25
+    square_x = ((r, -r, r, -r), (-r, r, r, -r), (-1, -1, 1, 1))  # PX4's order on a square frame
+    assert ardupilot_motor_order(*square_x, "x") == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="motor 1 of a quad plus"):
+        ardupilot_motor_order(*square_x, "plus")
+
+
+def test_hover_throttle_of_the_airframe_is_copter_parms() -> None:
+    """MOT_THST_HOVER 0.39: at that linearised thrust ArduPilot's PWM carries the 3 kg."""
+    plant = ap_plant()
+    spec = plant.ardupilot
+    e = spec.thrust_expo
+    c = (-(1 - e) + math.sqrt((1 - e) ** 2 + 4 * e * 0.39)) / (2 * e)  # (1-e)c + e c^2 = 0.39
+    pwm = 1000 + (spec.spin_min + c * (spec.spin_max - spec.spin_min)) * 1000
+    u = plant.from_ardupilot([round(pwm)] * 4 + [0] * 12)
+    p = plant.params
+    thrust = sum(p.thrust_coeff_n_s2 * (ui * p.rotor_speed_max_rad_s) ** 2 for ui in u)
+    assert thrust == pytest.approx(p.mass_kg * GRAVITY_M_S2, rel=0.005)
+    assert plant.from_ardupilot([1000] * 16) == [0.0] * 4 and plant.from_ardupilot([65535] * 16) == [1.0] * 4
+    one = plant.from_ardupilot([1000, 1000, 1700, 1000] + [0] * 12)
+    assert one[2] > 0 and one[0] == one[1] == one[3] == 0  # servo 3 is the front rotor (index 2)
+
+
+def test_spec_defaults_are_ardupilots_sitl_motor() -> None:
+    spec = ArduPilotSpec()
+    assert spec.throttle(1150) == 0.0 and spec.throttle(1950) == 1.0 and spec.throttle(1550) == pytest.approx(0.5)
+    plant = MultirotorPlant({"params": MultirotorParams(), "initial": MultirotorInitial(), "px4": Px4Spec()},
+                            1 / RATE, 1, np.random.default_rng(0))
+    assert plant.ardupilot == spec
+
+
+class FakeArduPilot:
+    """A UDP peer that sends servo packets as ArduPilot does and reads the JSON answers."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(10.0)
+        self.port = port
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendto(data, ("127.0.0.1", self.port))
+
+    def frame(self, data: bytes) -> tuple[bytes, dict[str, object]]:
+        self.send(data)
+        reply, _ = self.sock.recvfrom(65536)
+        return reply, json.loads(reply)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def start_plant(procs: Processes, run: Path, port: int, *sets: str) -> subprocess.Popen[str]:
+    p = procs.start("plant", str(AP), "--endpoint", f"udpin:127.0.0.1:{port}", "--out", str(run),
+                    "--set", "run.duration_s=0.01", *[a for s in sets for a in ("--set", s)])
+    wait_for(lambda: any(e["event"] == "started" for e in events(run)) or p.poll() is not None, 60,
+             "the plant to bind its port")
+    return p
+
+
+def test_plant_steps_once_per_new_frame_and_counts_the_rest(tmp_path: Path, procs: Processes) -> None:
+    """12 frames of 1/1200 s: a repeated frame is answered with the same state and no step, lost
+    frames are counted and cost one step, garbage, stale and foreign packets get no answer."""
+    run, port = tmp_path / "run", free_udp_port()
+    plant = start_plant(procs, run, port)
+    ap, other = FakeArduPilot(port), FakeArduPilot(port)
+    try:
+        times = []
+        r0, s0 = ap.frame(servo(0, 1000))
+        times.append(s0["timestamp"])
+        r1, s1 = ap.frame(servo(1, 1700))
+        times.append(s1["timestamp"])
+        again, _ = ap.frame(servo(1, 1700))  # ArduPilot resending: the same answer, byte for byte
+        assert again == r1
+        _, s = ap.frame(servo(4, 1700))  # frames 2 and 3 lost: one step
+        times.append(s["timestamp"])
+        ap.send(b"\x00" * 7)  # bad_length
+        ap.send(struct.pack("<HHI16H", 4321, RATE, 5, *[1500] * 16))  # bad_magic
+        ap.send(struct.pack("<HHI32H", MAGIC_16, RATE, 5, *[1500] * 32))  # bad_magic
+        ap.send(servo(2, 1700))  # stale
+        other.send(servo(5, 2000))  # foreign
+        for n in range(5, 14):  # the next answer is the next step's: none of those was answered
+            _, s = ap.frame(servo(n, 1700, MAGIC_32 if n == 5 else MAGIC_16))
+            times.append(s["timestamp"])
+        assert plant.wait(timeout=30) == 0, plant.communicate()[1]
+    finally:
+        ap.close()
+        other.close()
+    assert np.diff(times) == pytest.approx([1 / RATE] * 11) and times[0] == pytest.approx(1 / RATE)
+    out = outcome(run)
+    assert out["ticks"] == 12 and out["reason"] == "completed"
+    assert out["frames"] == {"repeated": 1, "lost": 2, "bad_length": 1, "bad_magic": 2, "stale": 1, "foreign": 1}
+    rec = load_record(run / "plant")
+    assert len(rec) == 12 and list(rec["tick"]) == list(range(12))
+    assert rec["m1"][0] == 0.0 and rec["m1"][1] == pytest.approx(ArduPilotSpec().speed_command(1700))
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["link"]["frames"]["plant"]["lost"] == 2
+    assert [e["ardupilot_hz"] for e in events(run) if e["event"] == "frame_rate"] == [RATE]
+
+
+def test_an_ardupilot_that_never_connects_fails_within_the_connect_timeout(tmp_path: Path,
+                                                                           procs: Processes) -> None:
+    run, port = tmp_path / "run", free_udp_port()
+    plant = start_plant(procs, run, port, "link.connect_timeout_s=1.0")
+    ap = FakeArduPilot(port)
+    try:
+        ap.send(b"garbage")
+        assert plant.wait(timeout=30) == 3
+    finally:
+        ap.close()
+    err = plant.communicate()[1]
+    assert "no servo packet from ArduPilot within 1 s" in err and "bad_length 1" in err
+
+
+def test_a_port_in_use_is_refused(tmp_path: Path, procs: Processes) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as holder:
+        holder.bind(("127.0.0.1", 0))
+        port = holder.getsockname()[1]
+        plant = start_plant(procs, tmp_path / "run", port)
+        assert plant.wait(timeout=30) == 5
+        assert f"udpin:127.0.0.1:{port} cannot be bound" in plant.communicate()[1]
