@@ -85,8 +85,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     from hil_bridge.run.launcher import launch, new_run_dir
     cfg = _load(args, [f"run.mode={args.mode!r}"] if args.mode else [])
     if cfg.link.transport == "ardupilot":
-        raise ConfigError(cfg.source, "link.transport", "expected zmq, unix or mavlink for `hil run`: with "
-                          "\"ardupilot\", ArduPilot is the controller (`hil ardupilot CONFIG --ardupilot DIR`)")
+        raise ConfigError(cfg.source, "link.transport", "expected zmq, unix or mavlink for `hil run`: "
+                          "with \"ardupilot\", ArduPilot is the controller "
+                          "(`hil ardupilot CONFIG --ardupilot DIR`)")
     _check_link(args, cfg, cfg.link.endpoint, ("plant", "controller"))
     return launch(cfg, new_run_dir(cfg, args.out))
 
@@ -117,8 +118,9 @@ def _node(args: argparse.Namespace, role: str) -> int:
         print(f"{role}: {'binding' if role == 'plant' else 'connecting to'} {endpoint}", flush=True)
     if cfg.link.transport == "ardupilot":
         if role != "plant":
-            raise ConfigError(cfg.source, "link.transport", "expected zmq, unix or mavlink for `hil controller`: "
-                              "ArduPilot's JSON backend is served by the plant (`hil plant`, `hil ardupilot`)")
+            raise ConfigError(cfg.source, "link.transport", "expected zmq, unix or mavlink for "
+                              "`hil controller`: ArduPilot's JSON backend is served by the plant "
+                              "(`hil plant`, `hil ardupilot`)")
         from hil_bridge.run import ardupilot
         run = ardupilot.run_plant
     elif cfg.link.transport == "mavlink":
@@ -210,6 +212,22 @@ def cmd_px4(args: argparse.Namespace) -> int:
     if verdict.code:
         print(f"hil px4: {verdict.reason}\n  records kept in {run_dir}", file=sys.stderr)
     return verdict.code
+
+def cmd_ardupilot(args: argparse.Namespace) -> int:
+    from hil_bridge.run.ardupilot_launch import launch
+    from hil_bridge.run.launcher import new_run_dir
+    cfg = _load(args)
+    if cfg.link.transport != "ardupilot":
+        raise ConfigError(args.config, "link.transport", f"expected \"ardupilot\" for `hil ardupilot` "
+                          f"(ArduPilot's JSON physics backend), got {cfg.link.transport!r}")
+    if not 0 <= args.instance <= 100:
+        raise ConfigError(args.config, "--instance", f"expected 0 to 100, got {args.instance}")
+    if not args.speedup > 0:
+        raise ConfigError(args.config, "--speedup", f"expected a positive factor, got {args.speedup:g}")
+    from hil_bridge.run.ardupilot_launch import find_build
+    find_build(args.ardupilot, args.config)  # before a run folder is made
+    return launch(cfg, new_run_dir(cfg, args.out), args.ardupilot, args.fly, args.instance, args.speedup,
+                  args.altitude, args.hold, args.wall_timeout)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -416,6 +434,23 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="the run folder (default: run.out_dir/NAME-TIMESTAMP)")
     p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_px4)
+
+    p = sub.add_parser("ardupilot", help="fly ArduCopter SITL against the plant (ArduPilot's JSON backend)")
+    _with_config(p)
+    p.add_argument("--ardupilot", metavar="DIR", help="ArduPilot's source tree with a SITL build "
+                   "(build/sitl/bin/arducopter; default: $ARDUPILOT_SITL_DIR)")
+    p.add_argument("--out", help="the run folder (default: run.out_dir/NAME-TIMESTAMP)")
+    p.add_argument("--fly", choices=("hover", "mission", "none"), default="hover",
+                   help="hover: arm in GUIDED, take off, hold, land (default); mission: upload and fly a "
+                   "mission; none: only start both (MAVLink on TCP 5760 + 10 x instance)")
+    p.add_argument("--instance", type=int, default=0, help="arducopter's -I (its ports: 5760 + 10 N ...)")
+    p.add_argument("--speedup", type=float, default=100.0, help="arducopter's --speedup: its pace limit "
+                   "(default 100: as fast as the lockstep allows; 1: real time)")
+    p.add_argument("--altitude", type=float, default=5.0, help="take-off altitude (m, default 5)")
+    p.add_argument("--hold", type=float, default=10.0, help="hover: seconds held (simulated, default 10)")
+    p.add_argument("--wall-timeout", type=float, default=900.0,
+                   help="give up after this long (s, default 900)")
+    p.set_defaults(func=cmd_ardupilot)
 
     p = sub.add_parser("sim", help="run plant and controller offline in one process (no sockets)")
     _with_config(p)

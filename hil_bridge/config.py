@@ -438,12 +438,14 @@ def _check_ardupilot(run: RunSection, plant: PlantSection, src: str) -> None:
     and ArduPilot sets the pace (its ``--speedup``): the plant steps once per frame."""
     lacks = protocols.lacks(plant.cls, ArduPilotPlant)
     if lacks:
-        raise ConfigError(src, "plant.model", f"expected a plant that serves ArduPilot (with ardupilot_state, "
-                          f"such as multirotor) for transport = \"ardupilot\", got {plant.model!r}, which has "
-                          f"no {', '.join(lacks)} (hil_bridge.core.protocols.ArduPilotPlant)")
+        raise ConfigError(src, "plant.model", "expected a plant that serves ArduPilot (with "
+                          "ardupilot_state, such as multirotor) for transport = \"ardupilot\", got "
+                          f"{plant.model!r}, which has no {', '.join(lacks)} "
+                          "(hil_bridge.core.protocols.ArduPilotPlant)")
     if run.mode != "lockstep":
         raise ConfigError(src, "run.mode", "expected \"lockstep\" for transport = \"ardupilot\": the plant "
-                          f"steps once per ArduPilot frame and ArduPilot paces itself (--speedup), got {run.mode!r}")
+                          "steps once per ArduPilot frame and ArduPilot paces itself (--speedup), "
+                          f"got {run.mode!r}")
 
 
 def _check_security(link: LinkSection, src: str) -> None:

@@ -358,15 +358,16 @@ class MultirotorPlant:
                                        self._c)[6:9].tolist()
         if self.params.ground_contact and x[2] <= 0.0 and accel_enu[2] < 0.0:
             accel_enu = [0.0, 0.0, 0.0]  # resting on the ground
-        gyro = flu_to_frd(body_rates(x[3], x[4], x[9], x[10], x[11]))
-        accel = specific_force_frd(accel_enu, x[3], x[4], x[5])
+        gyro = np.array(flu_to_frd(body_rates(x[3], x[4], x[9], x[10], x[11])))
+        accel = np.array(specific_force_frd(accel_enu, x[3], x[4], x[5]))
         a = self.ardupilot
         if a.gyro_noise_rad_s:
-            gyro = tuple(float(g) for g in gyro + a.gyro_noise_rad_s * self._rng.standard_normal(3))
+            gyro += a.gyro_noise_rad_s * self._rng.standard_normal(3)
         if a.accel_noise_m_s2:
-            accel = tuple(float(f) for f in accel + a.accel_noise_m_s2 * self._rng.standard_normal(3))
+            accel += a.accel_noise_m_s2 * self._rng.standard_normal(3)
         r_ned_frd = ENU_TO_NED @ rotation_zyx(x[3], x[4], x[5]) @ FLU_TO_FRD
-        return {"gyro": (gyro[0], gyro[1], gyro[2]), "accel_body": (accel[0], accel[1], accel[2]),
+        return {"gyro": (float(gyro[0]), float(gyro[1]), float(gyro[2])),
+                "accel_body": (float(accel[0]), float(accel[1]), float(accel[2])),
                 "position": enu_to_ned(x[0:3]), "velocity": enu_to_ned(x[6:9]),
                 "quaternion": quaternion_wxyz(r_ned_frd)}
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import socket
 import struct
@@ -53,7 +54,7 @@ def test_servo_packets_are_read_and_bad_ones_counted() -> None:
     assert p32 is not None and len(p32.pwm_us) == 32 and p32.frame_count == 8
     assert parse_servo(b"\x1a\x48" * 3, counters) is None  # bad_length
     assert parse_servo(struct.pack("<HHI16H", 1234, RATE, 1, *[0] * 16), counters) is None  # bad_magic
-    assert parse_servo(struct.pack("<HHI32H", MAGIC_16, RATE, 1, *[0] * 32), counters) is None  # 16's magic, 72 B
+    assert parse_servo(struct.pack("<HHI32H", MAGIC_16, RATE, 1, *[0] * 32), counters) is None  # 72 B
     assert counters == {"bad_length": 1, "bad_magic": 2}
 
 
@@ -99,7 +100,7 @@ def test_motor_order_follows_ardupilots_tables() -> None:
     # "+": 1 right, 2 left (counter-clockwise, -1 here), 3 front, 4 back (clockwise)
     plus = ardupilot_motor_order((0.0, 0.0, 0.35, -0.35), (-0.35, 0.35, 0.0, 0.0), (-1, -1, 1, 1), "plus")
     assert plus == [0, 1, 2, 3]
-    # the Iris in PX4's order, which is ArduPilot's quad X numbering too (arms not at 45 degrees: by direction)
+    # the Iris in PX4's order, ArduPilot's quad X numbering too; its arms are not at 45 degrees
     p = MultirotorParams()
     iris = [(math.degrees(math.atan2(-y, x))) for x, y in zip(p.rotor_x_m, p.rotor_y_m)]
     assert all(abs(abs(a) % 90 - 45) > 1 for a in iris)  # the Iris is not square: no match
@@ -130,7 +131,8 @@ def test_hover_throttle_of_the_airframe_is_copter_parms() -> None:
 
 def test_spec_defaults_are_ardupilots_sitl_motor() -> None:
     spec = ArduPilotSpec()
-    assert spec.throttle(1150) == 0.0 and spec.throttle(1950) == 1.0 and spec.throttle(1550) == pytest.approx(0.5)
+    assert spec.throttle(1150) == 0.0 and spec.throttle(1950) == 1.0
+    assert spec.throttle(1550) == pytest.approx(0.5)
     plant = MultirotorPlant({"params": MultirotorParams(), "initial": MultirotorInitial(), "px4": Px4Spec()},
                             1 / RATE, 1, np.random.default_rng(0))
     assert plant.ardupilot == spec
@@ -173,7 +175,7 @@ def test_plant_steps_once_per_new_frame_and_counts_the_rest(tmp_path: Path, proc
     ap, other = FakeArduPilot(port), FakeArduPilot(port)
     try:
         times = []
-        r0, s0 = ap.frame(servo(0, 1000))
+        _, s0 = ap.frame(servo(0, 1000))
         times.append(s0["timestamp"])
         r1, s1 = ap.frame(servo(1, 1700))
         times.append(s1["timestamp"])
@@ -196,7 +198,8 @@ def test_plant_steps_once_per_new_frame_and_counts_the_rest(tmp_path: Path, proc
     assert np.diff(times) == pytest.approx([1 / RATE] * 11) and times[0] == pytest.approx(1 / RATE)
     out = outcome(run)
     assert out["ticks"] == 12 and out["reason"] == "completed"
-    assert out["frames"] == {"repeated": 1, "lost": 2, "bad_length": 1, "bad_magic": 2, "stale": 1, "foreign": 1}
+    assert out["frames"] == {"repeated": 1, "lost": 2, "bad_length": 1, "bad_magic": 2, "stale": 1,
+                             "foreign": 1}
     rec = load_record(run / "plant")
     assert len(rec) == 12 and list(rec["tick"]) == list(range(12))
     assert rec["m1"][0] == 0.0 and rec["m1"][1] == pytest.approx(ArduPilotSpec().speed_command(1700))
@@ -226,3 +229,50 @@ def test_a_port_in_use_is_refused(tmp_path: Path, procs: Processes) -> None:
         plant = start_plant(procs, tmp_path / "run", port)
         assert plant.wait(timeout=30) == 5
         assert f"udpin:127.0.0.1:{port} cannot be bound" in plant.communicate()[1]
+
+
+def free_instance() -> int:
+    """An arducopter instance (-I N) whose TCP ports (5760 + 10 N ...) are free here."""
+    for n in range(40, 100):
+        ports = [5760 + 10 * n + k for k in (0, 2, 4)]
+        try:
+            for port in ports:
+                with socket.socket() as s:
+                    s.bind(("127.0.0.1", port))
+        except OSError:
+            continue
+        return n
+    raise AssertionError("no free arducopter instance")
+
+
+def test_a_folder_that_is_not_an_ardupilot_build_is_refused(tmp_path: Path) -> None:
+    from conftest import hil
+    r = hil("ardupilot", str(AP), "--ardupilot", str(tmp_path), "--out", str(tmp_path / "run"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    binary = tmp_path / "build/sitl/bin/arducopter"
+    assert f"--ardupilot: expected an ArduPilot build: no executable {binary}" in r.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_an_arducopter_that_never_connects_is_stopped_and_reported(tmp_path: Path, procs: Processes) -> None:
+    """A build whose arducopter never sends a frame and ignores SIGTERM: the run fails (exit 3)
+    with the plant's reason within its connect timeout, and the process is killed, not left."""
+    tree = tmp_path / "tree"
+    (tree / "build/sitl/bin").mkdir(parents=True)
+    (tree / "Tools/autotest/default_params").mkdir(parents=True)
+    (tree / "Tools/autotest/default_params/copter.parm").write_text("")
+    fake = tree / "build/sitl/bin/arducopter"
+    fake.write_text("#!/bin/sh\ntrap '' TERM\nwhile :; do sleep 1; done\n")
+    fake.chmod(0o755)
+    run = tmp_path / "run"
+    p = procs.start("ardupilot", str(AP), "--ardupilot", str(tree), "--out", str(run), "--instance",
+                    str(free_instance()), "--set", "link.endpoint=\"auto\"",
+                    "--set", "link.connect_timeout_s=2.0")
+    assert p.wait(timeout=60) == 3
+    err = p.communicate()[1]
+    assert "flight failed: the plant exited 3: no servo packet from ArduPilot within 2 s" in err
+    started = next(e for e in events(run) if e["source"] == "launcher" and e["event"] == "started")
+    with pytest.raises(ProcessLookupError):
+        os.kill(int(started["ardupilot_pid"]), 0)  # type: ignore[call-overload]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["exit"]["code"] == 3

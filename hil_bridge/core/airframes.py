@@ -1,7 +1,8 @@
 """What the autopilots assume of an airframe: where PX4 and ArduPilot put each motor, which of a
-plant's rotors is which autopilot motor, and how a body wrench is shared out among the rotors. A plant that serves PX4
-answers from its own geometry with these (:meth:`hil_bridge.core.protocols.Px4Plant.px4_vehicle`);
-the bridge names no rotor and no parameter of any plant."""
+plant's rotors is which autopilot motor, and how a body wrench is shared out among the rotors. A
+plant that serves PX4 answers from its own geometry with these
+(:meth:`hil_bridge.core.protocols.Px4Plant.px4_vehicle`); the bridge names no rotor and no
+parameter of any plant."""
 
 from __future__ import annotations
 
@@ -69,9 +70,9 @@ def ardupilot_motor_order(rotor_x_m: Sequence[float], rotor_y_m: Sequence[float]
             if abs(off) < 1.0 and math.hypot(x_frd, y_frd) > 0.0 and rotor_yaw_sign[j] == sign:
                 match.append(j)
         if len(match) != 1:
-            raise ValueError(f"ArduPilot motor {i + 1} of a quad {frame} ({angle_deg:g} degrees from the nose, "
-                             f"{'counter-' if yaw_factor > 0 else ''}clockwise) has no single counterpart in "
-                             "plant.params.rotor_x_m / rotor_y_m / rotor_yaw_sign")
+            raise ValueError(f"ArduPilot motor {i + 1} of a quad {frame} ({angle_deg:g} degrees from the "
+                             f"nose, {'counter-' if yaw_factor > 0 else ''}clockwise) has no single "
+                             "counterpart in plant.params.rotor_x_m / rotor_y_m / rotor_yaw_sign")
         order.append(match[0])
     return order
 

@@ -29,7 +29,14 @@ from hil_bridge.core.protocols import ArduPilotPlant, hook
 from hil_bridge.link.ardupilot_json import FrameCounter, encode_state, parse_servo
 from hil_bridge.link.base import WAIT_SLICE_S, EndpointError, Interrupted, PeerLost
 from hil_bridge.link.endpoints import parse_address
-from hil_bridge.run.cores import PLANT_TIMING, Diverged, Outcome, PlantCore, StopFlag, node_recorder, start_node
+from hil_bridge.run.cores import (
+    PLANT_TIMING,
+    Diverged,
+    Outcome,
+    PlantCore,
+    node_recorder,
+    start_node,
+)
 
 DEFAULT_PORT = 9002
 """ArduPilot's JSON port for instance 0 (9002 + 10 N for ``-I N``, or ``--sim-port-out``)."""

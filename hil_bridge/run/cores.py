@@ -223,7 +223,7 @@ def check_cores(cfg: Config) -> None:
     """Build both cores once, so that a plugin's own checks fail before anything starts."""
     p, c = PlantCore(cfg), ControllerCore(cfg)
     if cfg.link.transport in ("mavlink", "ardupilot"):
-        return  # our controller mixes its commands to PX4's motor outputs (hil_bridge/px4.py); ArduPilot flies alone
+        return  # our controller mixes to PX4's motor outputs (hil_bridge/px4.py); ArduPilot flies alone
     for table, other, what in ((p.model.outputs, c.law.inputs, "plant outputs / controller inputs"),
                                (c.law.outputs, p.model.inputs, "controller outputs / plant inputs")):
         diff = table.difference(other.to_wire())
