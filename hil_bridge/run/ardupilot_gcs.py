@@ -24,6 +24,9 @@ GCS_SYSTEM = 255
 class FlightError(RuntimeError):
     """The flight could not go on (a wait timed out, a command was refused)."""
 
+    flight: Flight | None = None
+    """What had happened until then, when a flight had begun."""
+
 
 @dataclass
 class Flight:
@@ -38,9 +41,13 @@ class Flight:
     """Mission items reached, in order (MISSION_ITEM_REACHED)."""
     home: tuple[float, float] | None = None
     """(lat, lon) in degrees where the vehicle armed."""
+    said: list[str] = field(default_factory=list)
+    """The autopilot's STATUSTEXT messages, with their time."""
+    error: str = ""
 
     def as_dict(self) -> dict[str, Any]:
         return {"plan": self.plan, "events": self.events, "reached": self.reached, "home": self.home,
+                "error": self.error, "said": self.said,
                 "estimate_hold_alt_m": {"min": min(self.hold_alt_m), "max": max(self.hold_alt_m)}
                 if self.hold_alt_m else None}
 
@@ -64,6 +71,7 @@ class Gcs:
         self.mode = ""
         self.alt_m = 0.0
         self.statustext: list[str] = []
+        self.said: list[str] = []
         self.reached: list[int] = []
         self.home: tuple[float, float] | None = None
         """(lat, lon) in degrees that mission items are placed from."""
@@ -89,12 +97,16 @@ class Gcs:
         if hasattr(m, "time_boot_ms"):
             self.t_s = max(self.t_s, m.time_boot_ms / 1000)
         if kind == "HEARTBEAT" and m.get_srcComponent() == 1 and m.type != mavutil.mavlink.MAV_TYPE_GCS:
-            self.armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-            self.mode = mavutil.mode_string_v10(m)
+            armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            mode = mavutil.mode_string_v10(m)
+            if (armed, mode) != (self.armed, self.mode):
+                self.said.append(f"{self.t_s:.2f} (heartbeat: {mode}, {'armed' if armed else 'disarmed'})")
+            self.armed, self.mode = armed, mode
         elif kind == "GLOBAL_POSITION_INT":
             self.alt_m = m.relative_alt / 1000
         elif kind == "STATUSTEXT":
             self.statustext.append(m.text)
+            self.said.append(f"{self.t_s:.2f} {m.text}")
         elif kind == "MISSION_ITEM_REACHED":
             self.reached.append(m.seq)
         return m
@@ -133,10 +145,16 @@ class Gcs:
             if self.t_s > until:
                 raise FlightError(f"mode {name}: not within 30 s (the mode is {self.mode})")
 
-    def arm(self, sim_timeout_s: float) -> float:
-        """Arm, retrying every 2 s of autopilot time while the pre-arm checks (GPS, EKF) fail."""
+    def arm(self, mode: str, sim_timeout_s: float) -> float:
+        """Arm in ``mode``, retrying every 2 s of autopilot time while the pre-arm checks (GPS,
+        EKF) fail; the mode is set again before each try (ArduPilot sets its initial mode once
+        it has booted, after it has begun to answer)."""
         until = self.t_s + sim_timeout_s
-        while not self.armed:
+        while not (self.armed and self.mode == mode):
+            if self.armed:
+                raise FlightError(f"arming: the vehicle armed in {self.mode}, not {mode}")
+            if self.mode != mode:
+                self.set_mode(mode)
             self.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
             sent = self.t_s
             while not self.armed and self.t_s - sent < 2.0:
@@ -199,8 +217,7 @@ def fly(address: str, plan: str, altitude_m: float, hold_s: float, wall_timeout_
                       (mavutil.mavlink.MAV_CMD_NAV_WAYPOINT, 10.0, 10.0, altitude_m),
                       (mavutil.mavlink.MAV_CMD_NAV_LAND, 10.0, 10.0, 0.0)])
             flight.events["uploaded"] = g.t_s
-        g.set_mode("GUIDED")
-        flight.events["armed"] = g.arm(arm_timeout_s)
+        flight.events["armed"] = g.arm("GUIDED", arm_timeout_s)
         flight.home = g.position()
         if plan == "mission":
             g.set_mode("AUTO")
@@ -219,8 +236,11 @@ def fly(address: str, plan: str, altitude_m: float, hold_s: float, wall_timeout_
             g.set_mode("LAND")
             flight.events["land_start"] = g.t_s
         flight.events["disarmed"] = g.wait("landing and disarming", lambda: not g.armed, 120.0)
-        flight.reached = list(g.reached)
         return flight
+    except FlightError as exc:
+        flight.error = str(exc)
+        exc.flight = flight
+        raise
     finally:
-        flight.reached = list(g.reached)
+        flight.reached, flight.said = list(g.reached), list(g.said)
         g.close()

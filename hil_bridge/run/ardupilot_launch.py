@@ -188,6 +188,8 @@ def launch(cfg: Config, run_dir: Path, directory: str | None, plan: str, instanc
                 code, reason = int(Exit.OK), f"{plan} flown: armed, {done}, landed and disarmed"
             except FlightError as exc:
                 code, reason = int(Exit.PEER_LOST), f"flight failed: {exc}"
+                if exc.flight is not None:
+                    (run_dir / "flight.json").write_text(json.dumps(exc.flight.as_dict(), indent=1) + "\n")
     except FlightError as exc:
         code, reason = int(Exit.PEER_LOST), str(exc)
     finally:
