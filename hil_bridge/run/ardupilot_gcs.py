@@ -210,16 +210,14 @@ def fly(address: str, plan: str, altitude_m: float, hold_s: float, wall_timeout_
     try:
         g.connect()
         flight.events["connected"] = g.t_s
+        flight.events["armed"] = g.arm("GUIDED", arm_timeout_s)
+        flight.home = g.home = g.position()  # the EKF has its origin once it can arm
         if plan == "mission":
-            g.home = g.position()
             g.upload([(mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, altitude_m),
                       (mavutil.mavlink.MAV_CMD_NAV_WAYPOINT, 10.0, 0.0, altitude_m),
                       (mavutil.mavlink.MAV_CMD_NAV_WAYPOINT, 10.0, 10.0, altitude_m),
                       (mavutil.mavlink.MAV_CMD_NAV_LAND, 10.0, 10.0, 0.0)])
             flight.events["uploaded"] = g.t_s
-        flight.events["armed"] = g.arm("GUIDED", arm_timeout_s)
-        flight.home = g.position()
-        if plan == "mission":
             g.set_mode("AUTO")
             g.command(mavutil.mavlink.MAV_CMD_MISSION_START, 0, 0)
             flight.events["mission_started"] = g.t_s

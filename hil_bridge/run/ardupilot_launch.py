@@ -122,8 +122,10 @@ def flight_figures(run_dir: Path, flight: dict[str, Any], altitude_m: float, rat
                            "horizontal_drift_max_m": float(drift.max())}
     if "disarmed" in ev and len(z):
         end = t <= ev["disarmed"]
+        airborne = np.nonzero(end & (z > 0.0))[0]  # the touchdown: the last row off the ground
         out["landed"] = {"z_m": float(z[end][-1]), "vz_m_s": float(rec["vz"][end][-1]),
-                         "touchdown_speed_m_s": float(np.abs(rec["vz"][end][-int(rate_hz):]).max()),
+                         "touchdown_speed_m_s": float(abs(rec["vz"][airborne[-1]])) if len(airborne) else None,
+                         "touchdown_s": float(t[airborne[-1]]) if len(airborne) else None,
                          "disarmed_s": ev["disarmed"]}
     return out
 
