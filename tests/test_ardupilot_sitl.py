@@ -47,6 +47,7 @@ def test_arm_in_guided_take_off_hold_and_land(tmp_path: Path, procs: Processes) 
     assert hold["seconds"] >= 10 and hold["altitude_error_max_m"] < 0.5
     assert hold["horizontal_drift_max_m"] < 1.0
     assert abs(f["landed"]["z_m"]) < 0.05 and abs(f["landed"]["vz_m_s"]) < 0.05  # on the ground, disarmed
+    assert f["landed"]["touchdown_speed_m_s"] < 1.0  # LAND's final descent (LAND_SPEED 0.5 m/s), no drop
     assert 4.5 < f["max_altitude_m"] < 6.0
     assert s["link"]["frames"]["plant"].get("foreign", 0) == 0
 

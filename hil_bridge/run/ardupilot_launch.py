@@ -122,10 +122,12 @@ def flight_figures(run_dir: Path, flight: dict[str, Any], altitude_m: float, rat
                            "horizontal_drift_max_m": float(drift.max())}
     if "disarmed" in ev and len(z):
         end = t <= ev["disarmed"]
-        airborne = np.nonzero(end & (z > 0.0))[0]  # the touchdown: the last row off the ground
+        top = int(np.argmax(z))
+        down = np.nonzero(z[top:] <= 0.0)[0]  # the touchdown: the first row on the ground after the top
+        touch = top + int(down[0]) if len(down) and down[0] > 0 else None
         out["landed"] = {"z_m": float(z[end][-1]), "vz_m_s": float(rec["vz"][end][-1]),
-                         "touchdown_speed_m_s": float(abs(rec["vz"][airborne[-1]])) if len(airborne) else None,
-                         "touchdown_s": float(t[airborne[-1]]) if len(airborne) else None,
+                         "touchdown_speed_m_s": None if touch is None else float(abs(rec["vz"][touch - 1])),
+                         "touchdown_s": None if touch is None else float(t[touch]),
                          "disarmed_s": ev["disarmed"]}
     return out
 
