@@ -30,8 +30,8 @@ from hil_bridge.core.errors import ConfigError
 from hil_bridge.core.exits import Exit
 from hil_bridge.core.records import EventLog, load_record, read_events
 from hil_bridge.link.endpoints import parse_address
-from hil_bridge.run.cores import StopFlag
 from hil_bridge.run.ardupilot_gcs import FlightError, fly
+from hil_bridge.run.cores import StopFlag
 from hil_bridge.run.launcher import auto_endpoint, write_config
 
 BINARY = Path("build/sitl/bin/arducopter")
