@@ -34,14 +34,15 @@ def fly(procs: Processes, run: Path, *args: str) -> dict[str, Any]:
         with pytest.raises(ProcessLookupError):
             os.kill(int(started[key]), 0)
     summary: dict[str, Any] = json.loads((run / "summary.json").read_text())
-    print(json.dumps({"realtime_factor": summary["realtime_factor"], "flight": summary["flight"],
+    print(json.dumps({"realtime_factor": summary["realtime_factor"],
+                      "flight": summary["ardupilot_flight"],
                       "frames": summary["link"]["frames"]}))  # the figures, with -s
     return summary
 
 
 def test_arm_in_guided_take_off_hold_and_land(tmp_path: Path, procs: Processes) -> None:
     s = fly(procs, tmp_path / "run", "--fly", "hover", "--altitude", "5", "--hold", "10")
-    f = s["flight"]
+    f = s["ardupilot_flight"]
     assert f["time_to_arm_s"] > 0
     hold = f["hold"]
     assert hold["seconds"] >= 10 and hold["altitude_error_max_m"] < 0.5
@@ -55,8 +56,8 @@ def test_arm_in_guided_take_off_hold_and_land(tmp_path: Path, procs: Processes) 
 def test_a_mission_uploaded_over_mavlink_is_flown(tmp_path: Path, procs: Processes) -> None:
     """Take-off to 5 m, 10 m north, 10 m east, land there: the truth passes both waypoints."""
     s = fly(procs, tmp_path / "run", "--fly", "mission", "--altitude", "5")
-    f = s["flight"]
-    flight = json.loads((tmp_path / "run" / "flight.json").read_text())
+    f = s["ardupilot_flight"]
+    flight = json.loads((tmp_path / "run" / "ardupilot-flight.json").read_text())
     assert [1, 2, 3] == [n for n in flight["reached"] if n in (1, 2, 3)][:3]
     assert f["max_north_m"] > 9.0 and f["max_east_m"] > 9.0
     assert abs(f["landed"]["z_m"]) < 0.05

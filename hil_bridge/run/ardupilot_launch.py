@@ -5,9 +5,9 @@ The plant runs as ``hil plant`` (ArduPilot's JSON backend on a free loopback UDP
 runs in a scratch folder of the run (``RUN/ardupilot``: its eeprom.bin and logs) with
 ``--model JSON:127.0.0.1 --serial0 tcp:0 -I N --sim-port-out PORT`` and the stock copter
 defaults. The run folder holds the plant record, events, ``ardupilot.log`` (its console),
-``plant.log``, ``flight.json`` and ``summary.json``. At the end arducopter gets SIGTERM and,
-after a grace period, SIGKILL (it keeps resending its last frame to a plant that has gone);
-no process outlives the launcher.
+``plant.log``, ``ardupilot-flight.json`` and ``summary.json``. At the end arducopter gets
+SIGTERM and, after a grace period, SIGKILL (it keeps resending its last frame to a plant that
+has gone); no process outlives the launcher.
 """
 
 from __future__ import annotations
@@ -193,7 +193,8 @@ def launch(cfg: Config, run_dir: Path, directory: str | None, plan: str, instanc
             except FlightError as exc:
                 code, reason = int(Exit.PEER_LOST), f"flight failed: {exc}"
                 if exc.flight is not None:
-                    (run_dir / "flight.json").write_text(json.dumps(exc.flight.as_dict(), indent=1) + "\n")
+                    body = json.dumps(exc.flight.as_dict(), indent=1)
+                    (run_dir / "ardupilot-flight.json").write_text(body + "\n")
     except FlightError as exc:
         code, reason = int(Exit.PEER_LOST), str(exc)
     finally:
@@ -203,12 +204,13 @@ def launch(cfg: Config, run_dir: Path, directory: str | None, plan: str, instanc
     summary = summarize(run_dir, cfg.run.mode, cfg.run.control_rate_hz, cfg.run.name, cfg.hash,
                         (code, reason))
     if flight is not None:
-        (run_dir / "flight.json").write_text(json.dumps(flight, indent=1) + "\n")
-        summary["flight"] = flight_figures(run_dir, flight, altitude_m, cfg.run.control_rate_hz)
+        (run_dir / "ardupilot-flight.json").write_text(json.dumps(flight, indent=1) + "\n")
+        summary["ardupilot_flight"] = flight_figures(run_dir, flight, altitude_m,
+                                                     cfg.run.control_rate_hz)
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(format_summary(summary))
-    if "flight" in summary:
-        print("flight: " + json.dumps(summary["flight"]))
+    if "ardupilot_flight" in summary:
+        print("ardupilot flight: " + json.dumps(summary["ardupilot_flight"]))
     print(f"record: {run_dir}")
     if code:
         print(f"hil ardupilot: {reason}", file=sys.stderr)
