@@ -38,6 +38,9 @@ BINARY = Path("build/sitl/bin/arducopter")
 DEFAULTS = Path("Tools/autotest/default_params/copter.parm")
 GRACE_S = 3.0
 """How long arducopter and the plant get to end after being asked, before SIGKILL."""
+PLANT_START_S = 120.0
+"""The longest the plant may take to bind its port (its imports and compiled kernels: seconds on a
+loaded machine); ``link.connect_timeout_s`` counts from then, for arducopter's first frame."""
 BASE_PORT = 5760
 """ArduPilot's SERIAL0 TCP port for instance 0 (5760 + 10 N for ``-I N``)."""
 
@@ -157,7 +160,7 @@ def launch(cfg: Config, run_dir: Path, directory: str | None, plan: str, instanc
                                      stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         procs.append((plant, signal.SIGINT))
         while not any(e["event"] == "started" and e["source"] == "plant" for e in read_events(run_dir)):
-            if plant.poll() is not None or stop.set or time.monotonic() - start > cfg.link.connect_timeout_s:
+            if plant.poll() is not None or stop.set or time.monotonic() - start > PLANT_START_S:
                 raise FlightError("the plant did not start: " + (run_dir / "plant.log").read_text()[-500:])
             time.sleep(0.05)
         argv = [str(binary.resolve()), "--model", "JSON:127.0.0.1", "--serial0", "tcp:0", "--speedup",
