@@ -4,8 +4,8 @@ config values, on offline runs.
 The PSO is a general tool (:func:`pso` minimises any batch cost over a box). ``hil tune`` uses
 it on the cost the config's ``[tune]`` section names: the sum over ``axes`` of ITAE, ISE or IAE
 of the tracking error, plus penalties. A swarm is evaluated at once: in one compiled call when the
-law can fly its configurations that way (the quadrotor cascades on an ideal bench), else over a
-process pool. A run that diverges costs :data:`hil_bridge.run.offline.DIVERGED_COST`.
+law can fly its configurations that way (the quadrotor cascades, on the benches the compiled
+lane covers: :mod:`hil_bridge.board.plan`), else over a process pool. A run that diverges costs :data:`hil_bridge.run.offline.DIVERGED_COST`.
 """
 
 from __future__ import annotations
