@@ -537,9 +537,13 @@ interpreter (``python -c pass``); ``hil sim`` of the quadrotor, numba's cache wa
 def startup_seconds(rounds: int) -> dict[str, tuple[float, float]]:
     """Median (wall s, CPU s) of each command, each round a fresh process of each in turn, so that
     a change in the machine's load falls on all of them alike. ``sim`` runs once unmeasured
-    first: what is measured is a warm start (compiled kernels loaded from numba's cache)."""
+    first: what is measured is a warm start (compiled kernels loaded from numba's cache, modules
+    from their bytecode: ``PYTHONDONTWRITEBYTECODE``, which some shells and CI set, is taken out
+    of the commands' environment, as an installed package has its bytecode written)."""
     import resource
     import statistics
+
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
 
     hil = Path(sys.executable).with_name("hil")
     cli = [str(hil)] if hil.exists() else [sys.executable, "-m", "hil_bridge.cli"]
@@ -548,7 +552,7 @@ def startup_seconds(rounds: int) -> dict[str, tuple[float, float]]:
         def timed(name: str, args: list[str]) -> None:
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
-            done = subprocess.run(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            done = subprocess.run(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
             wall = time.perf_counter() - t0
             after = resource.getrusage(resource.RUSAGE_CHILDREN)
             if done.returncode != 0:
@@ -557,7 +561,8 @@ def startup_seconds(rounds: int) -> dict[str, tuple[float, float]]:
             times[name].append((wall, cpu))
 
         sim = [*cli, "sim", str(CONFIG), "--out"]
-        subprocess.run([*sim, f"{tmp}/warm"], stdout=subprocess.DEVNULL, check=True)
+        subprocess.run([*sim, f"{tmp}/warm"], stdout=subprocess.DEVNULL, check=True, env=env)
+        subprocess.run([*cli, "compare", f"{tmp}/warm", f"{tmp}/warm"], stdout=subprocess.DEVNULL, env=env)
         for i in range(rounds):
             timed("bare", [sys.executable, "-c", "pass"])
             timed("check", [*cli, "check", str(CONFIG)])
