@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup run test bench soak studies lint clean
+.PHONY: setup browser run test bench soak studies lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -12,7 +12,22 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev,dask]'
 	touch $(STAMP)
 
-setup: $(STAMP)
+# The live view's charts: uPlot from npm, copied into the package (served from there: no CDN).
+UPLOT_VERSION := 1.6.32
+VENDOR := hil_bridge/live/static/vendor
+$(VENDOR)/uPlot.iife.min.js: Makefile
+	npm install --silent --no-audit --no-fund --prefix build/npm uplot@$(UPLOT_VERSION)
+	mkdir -p $(VENDOR)
+	cp build/npm/node_modules/uplot/dist/uPlot.iife.min.js build/npm/node_modules/uplot/dist/uPlot.min.css \
+	    build/npm/node_modules/uplot/LICENSE $(VENDOR)/
+
+# The browser tests' browser (tests/test_live.py): Debian's chromium, installed when missing and
+# this is root; elsewhere the tests skip, saying why.
+browser:
+	@if [ ! -x /usr/bin/chromium ] && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    apt-get update -q && apt-get install -y -q chromium; fi
+
+setup: $(STAMP) $(VENDOR)/uPlot.iife.min.js browser
 
 ## run: the thesis's headline: SC-PSO against PID and SMC on the helix, ideal and over the
 ## emulated DS1104 bench, every run over two processes in lockstep (about a minute)
@@ -23,7 +38,7 @@ run: $(STAMP)
 ## test: the whole test suite (end-to-end tests start real processes on loopback), one worker
 ## process per CPU (pytest-xdist; TEST_JOBS=0 runs it in one process, one test at a time)
 TEST_JOBS ?= auto
-test: $(STAMP)
+test: setup
 	$(BIN)/python -m pytest -n $(TEST_JOBS) --dist worksteal
 
 ## bench: loop rate against a bare ping-pong, real-time pacing, chains, swarm and tuning, plant cost,

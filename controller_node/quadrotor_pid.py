@@ -25,7 +25,7 @@ from controller_node.pid import PidGains
 from controller_node.quadrotor_kernels import LOOPS, PID, QUAD_COMMAND, QUAD_MEASUREMENT, cascade_step
 from controller_node.trajectories import POSE_REFERENCE, POSE_TRAJECTORIES
 from hil_bridge.core.coordinates import euler_rates
-from hil_bridge.core.protocols import ConfigTypes, VehicleTruth
+from hil_bridge.core.protocols import ConfigTypes, Tunable, VehicleTruth
 from hil_bridge.core.signals import SignalTable
 
 
@@ -132,6 +132,31 @@ class QuadrotorPidCascade(QuadrotorCascade):
     def initial_state(self) -> tuple[float, ...]:
         return (0.0,) * len(LOOPS)  # one integral per loop
 
+    # -- online changes (hil_bridge.core.protocols.Tunes) ------------------------------------------
+
+    def tunables(self) -> list[Tunable]:
+        """The four gains of each loop (live, within :data:`LIVE_LIMITS`), and the nominal mass,
+        listed but fixed while running (the compiled step's vehicle figures are set at start)."""
+        out = [Tunable(f"params.{loop}.{gain}", float(self.gains[i, j]), 0.0, LIVE_LIMITS[gain],
+                       GAIN_UNITS[gain][i >= 3])
+               for i, loop in enumerate(LOOPS) for j, gain in enumerate(GAINS)]
+        return [*out, Tunable("vehicle.mass_kg", self.vehicle.mass_kg, 0.0, 10.0, "kg", live=False)]
+
+    def set_tunable(self, name: str, value: float) -> None:
+        """A gain ``params.LOOP.GAIN`` from the next step on (the loop's integral is kept)."""
+        _, loop, gain = name.split(".")
+        self.gains[LOOPS.index(loop), GAINS.index(gain)] = float(value)
+
+
+GAINS = ("kp", "ki", "kd", "integral_limit")
+"""A loop's gains, in the order of a row of ``QuadrotorCascade.gains``."""
+LIVE_LIMITS = {"kp": 1000.0, "ki": 100.0, "kd": 100.0, "integral_limit": 20.0}
+"""Upper limits of an online change (the lower ones are 0): a slip of the finger is refused,
+any gain the reference's tuning uses (kp 225 on the inner loops) is within them."""
+GAIN_UNITS = {"kp": ("1/s^2", "1/s^2"), "ki": ("1/s^3", "1/s^3"), "kd": ("1/s", "1/s"),
+              "integral_limit": ("m/s^2", "rad/s^2")}
+"""Units of each gain (outer loops, inner loops): desired accelerations from errors in m or rad."""
+
 
 def nominal_array(v: QuadrotorNominal) -> np.ndarray:
     """The vehicle figures as :func:`controller_node.quadrotor_kernels.cascade_step` takes them."""
@@ -140,7 +165,8 @@ def nominal_array(v: QuadrotorNominal) -> np.ndarray:
 
 
 if TYPE_CHECKING:  # mypy holds the classes to the plugin contract (hil_bridge.core.protocols)
-    from hil_bridge.core.protocols import ControlLaw, Px4Law
+    from hil_bridge.core.protocols import ControlLaw, Px4Law, Tunes
 
     _law: type[ControlLaw[tuple[float, ...]]] = QuadrotorPidCascade
+    _tunes: type[Tunes] = QuadrotorPidCascade
     _px4: type[Px4Law] = QuadrotorCascade

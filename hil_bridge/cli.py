@@ -11,7 +11,7 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from hil_bridge.core.compiled import interpreted
 from hil_bridge.core.constants import MODES
@@ -85,7 +85,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     from hil_bridge.run.launcher import launch, new_run_dir
     cfg = _load(args, [f"run.mode={args.mode!r}"] if args.mode else [])
     _check_link(args, cfg, cfg.link.endpoint, ("plant", "controller"))
-    return launch(cfg, new_run_dir(cfg, args.out))
+    if args.live is not None and not 0 <= args.live < 65536:
+        raise ConfigError(args.config, "--live", f"expected a TCP port (0 to 65535), got {args.live}")
+    return launch(cfg, new_run_dir(cfg, args.out), live=args.live)
 
 
 def _node(args: argparse.Namespace, role: str) -> int:
@@ -100,6 +102,14 @@ def _node(args: argparse.Namespace, role: str) -> int:
             raise ConfigError(cfg.source, "--endpoint", f"expected {problem}; got {args.endpoint!r}")
     endpoint = args.endpoint or auto_endpoint(cfg, private=False)
     _check_link(args, cfg, endpoint, (role,))
+    if args.tap is not None:
+        from hil_bridge.live.tap import prefix_problem
+        problem = prefix_problem(args.tap)
+        if problem is not None:
+            raise ConfigError(cfg.source, "--tap", problem)
+        if cfg.link.transport == "mavlink":
+            raise ConfigError(cfg.source, "--tap", "expected a ZeroMQ or unix link (the MAVLink loops "
+                              "have no tap yet)")
     out = Path(args.out or f"{cfg.run.out_dir}/{cfg.run.name}-{role}")
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -117,7 +127,10 @@ def _node(args: argparse.Namespace, role: str) -> int:
         run = px4.run_plant if role == "plant" else px4.run_controller
     else:
         run = run_plant if role == "plant" else run_controller
-    outcome = run(cfg, endpoint, out, cpu)
+    if args.tap:
+        outcome = (run_plant if role == "plant" else run_controller)(cfg, endpoint, out, cpu, args.tap)
+    else:
+        outcome = run(cfg, endpoint, out, cpu)
     if outcome.code:
         print(f"{role}: {outcome.reason}", file=sys.stderr)
     if not args.quiet:
@@ -208,14 +221,73 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from hil_bridge.run.cores import simulate
     from hil_bridge.run.launcher import new_run_dir, write_config
     cfg = _load(args)
+    changes = _replayed(args, cfg) if args.replay else None
     run_dir = new_run_dir(cfg, args.out)
     write_config(cfg, run_dir)
-    outcome = simulate(cfg, run_dir)
+    outcome = simulate(cfg, run_dir, changes)
     print(format_summary(summarize(run_dir, "offline", cfg.run.control_rate_hz, cfg.run.name, cfg.hash)))
     print(f"run folder: {run_dir}")
     if outcome.code:
         print(f"hil sim: {outcome.reason}", file=sys.stderr)
     return outcome.code
+
+
+def _replayed(args: argparse.Namespace, cfg: Config) -> dict[int, list[tuple[str, float]]]:
+    """The parameter changes of the run ``--replay`` names, checked against ``cfg``."""
+    from hil_bridge.core.records import read_events
+    from hil_bridge.live.tap import recorded_changes
+    run = Path(args.replay)
+    try:
+        events = read_events(run)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(str(run / "events.jsonl"), "--replay",
+                          f"expected a run's event log: {exc}") from None
+    hashes = {e.get("config_hash") for e in events if e.get("event") == "started"}
+    if not hashes:
+        raise ConfigError(str(run), "--replay", "expected a run folder of hil run (its events.jsonl "
+                          "names the nodes' config hash)")
+    if hashes != {cfg.hash}:
+        raise ConfigError(args.config, "--replay", f"expected the configuration {run} ran (config hash "
+                          f"{', '.join(sorted(map(str, hashes)))}); this one's is {cfg.hash}")
+    changes = recorded_changes(events)
+    from hil_bridge.core.protocols import Tunes, hook
+    if changes and hook(cfg.controller.cls, Tunes) is None:
+        raise ConfigError(args.config, "--replay", "expected a law with tunable parameters")
+    return changes
+
+
+def _serve(args: argparse.Namespace, prefix: str | None = None, view: dict[str, Any] | None = None) -> int:
+    """The live view's server on 127.0.0.1 until interrupted: nodes' taps, or a finished run."""
+    if not 0 <= args.port < 65536:
+        print(f"hil {args.command}: --port: expected a TCP port (0 to 65535), got {args.port}",
+              file=sys.stderr)
+        return int(Exit.CONFIG)
+    from hil_bridge.live.server import Hub, serve
+    from hil_bridge.run.launcher import free_port
+    hub = Hub(prefix)
+    hub.view = view
+    serve(hub, args.port or free_port())
+    return int(Exit.OK)
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    from hil_bridge.live.tap import prefix_problem
+    problem = prefix_problem(args.prefix)
+    if problem is not None:
+        print(f"hil watch: {args.prefix}: {problem}", file=sys.stderr)
+        return int(Exit.CONFIG)
+    return _serve(args, prefix=args.prefix)
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from hil_bridge.core.records import records_in
+    from hil_bridge.live.server import load_view
+    run = Path(args.run)
+    if not run.is_dir() or not records_in(run):
+        print(f"hil view: {run}: expected a run folder (with plant.json/.f64 or controller.json/.f64)",
+              file=sys.stderr)
+        return int(Exit.CONFIG)
+    return _serve(args, view=load_view(run))
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -378,6 +450,8 @@ def parser() -> argparse.ArgumentParser:
     _with_config(p)
     p.add_argument("--out", help="the run folder (default: run.out_dir/NAME-TIMESTAMP)")
     p.add_argument("--mode", choices=MODES, help="override run.mode")
+    p.add_argument("--live", type=int, nargs="?", const=0, metavar="PORT",
+                   help="serve the live view on 127.0.0.1:PORT while the run goes (default: a free port)")
     p.set_defaults(func=cmd_run)
 
     for role in ("plant", "controller"):
@@ -388,6 +462,8 @@ def parser() -> argparse.ArgumentParser:
                        "(ZeroMQ), unix:///tmp/bench.unix (transport unix), tcp:0.0.0.0:4560 (MAVLink)")
         p.add_argument("--out", help="folder for this node's record")
         p.add_argument("--cpu", type=int, help=f"pin to this CPU (overrides {role}.cpu)")
+        p.add_argument("--tap", metavar="ipc://PATH", help="publish to the live view (hil watch PATH) on "
+                       "sockets named after PATH (its folder should be private)")
         p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
         p.set_defaults(func=lambda a, r=role: _node(a, r))
 
@@ -411,7 +487,19 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="run plant and controller offline in one process (no sockets)")
     _with_config(p)
     p.add_argument("--out", help="the run folder")
+    p.add_argument("--replay", metavar="RUN", help="apply the parameter changes RUN (a live run of this "
+                   "config) recorded, each at its tick: the record equals RUN's bit for bit")
     p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("watch", help="serve the live view of nodes started with --tap ipc://PATH")
+    p.add_argument("prefix", metavar="ipc://PATH")
+    p.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
+    p.set_defaults(func=cmd_watch)
+
+    p = sub.add_parser("view", help="open a finished run in the live view's page, with a time cursor")
+    p.add_argument("run")
+    p.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("check", help="validate a config and exit (0 ok, 2 with the problem named)")
     _with_config(p)
@@ -514,11 +602,11 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="measure the loop, the link and real-time pacing")
     p.add_argument("--quick", action="store_true", help="short runs (a smoke check of the benchmark)")
-    p.add_argument("--only", choices=("lockstep", "realtime", "filter", "startup"),
+    p.add_argument("--only", choices=("lockstep", "realtime", "filter", "startup", "live"),
                    help="run one section only (lockstep: the loop against bare exchanges, with where a "
                    "tick goes; filter: the filter against real time; realtime: the real-time rows "
                    "against the bare pacing loop; startup: check, compare and sim against "
-                   "the bare interpreter)")
+                   "the bare interpreter; live: lockstep and real time with and without a viewer)")
     p.set_defaults(func=cmd_bench)
     return top
 

@@ -25,7 +25,9 @@ for _unit, _below in (
     ("hil_bridge.link", ("hil_bridge.core", "hil_bridge.board")),
     ("hil_bridge.config", ("hil_bridge.core", "hil_bridge.board", "hil_bridge.link")),
     ("hil_bridge.analysis", ("hil_bridge.config",)),
-    ("hil_bridge.run", ("hil_bridge.analysis",)),
+    # The live view: the nodes (run) import its tap; its server reads taps and records only.
+    ("hil_bridge.live", ("hil_bridge.analysis",)),
+    ("hil_bridge.run", ("hil_bridge.live",)),
     ("hil_bridge.tools", ("hil_bridge.run",)),
     ("hil_bridge.cli", ("hil_bridge.tools",)),
 ):

@@ -33,6 +33,8 @@ protocol                  on      what the bridge does with it
                                   ``[[faults]]`` (:mod:`hil_bridge.board.faults`)
 :class:`SensorFaults`     plant   ``sensor_signals`` + ``position_enu``: which outputs each sensor
                                   measures, for ``sensor`` and ``gps_jump`` faults on our links
+:class:`Tunes`            law     ``tunables()`` + ``set_tunable(name, value)``: parameters the live view
+                                  may change while the loop runs (``hil run --live``), applied at a tick
 ========================  ======  ====================================================================
 
 Fused compiled loops of one plant and one law are not a hook on either: they are a
@@ -41,6 +43,7 @@ Fused compiled loops of one plant and one law are not a hook on either: they are
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -208,6 +211,49 @@ class SmoothPart(Protocol):
     def smooth_equivalent(self) -> tuple[Any, str] | None:
         """The same law with those terms taken out, and a sentence naming what was left out; or
         None if, as configured, it has none."""
+        ...
+
+
+@dataclass(frozen=True)
+class Tunable:
+    """One parameter a law offers to change online (:class:`Tunes`), with its limits."""
+
+    name: str
+    """Dotted, as in the config below ``[controller]``: ``params.x.kp``."""
+    value: float
+    """Its value now."""
+    low: float
+    high: float
+    """Inclusive limits of a change (in ``unit``)."""
+    unit: str = "1"
+    kind: str = "float"
+    """``float`` or ``int``: a value of another type is refused."""
+    live: bool = True
+    """Whether it may change while the loop runs (else it is listed, and a change refused)."""
+
+    def problem(self, value: object) -> str | None:
+        """Why ``value`` cannot be this parameter's new value, or None if it can."""
+        if not self.live:
+            return f"{self.name} cannot change while the loop runs (it is set in the config)"
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+                self.kind == "int" and not isinstance(value, int)):
+            return f"{self.name} expects {'an integer' if self.kind == 'int' else 'a number'}, got {value!r}"
+        if not math.isfinite(value) or not self.low <= value <= self.high:
+            return f"{self.name} expects a value in [{self.low:g}, {self.high:g}] {self.unit}, got {value!r}"
+        return None
+
+
+class Tunes(Protocol):
+    """A law whose parameters may change while it runs: the live view lists them with their
+    limits, a change reaches the node and is applied before the law's step of one tick (recorded
+    in ``events.jsonl`` with that tick, so ``hil sim --replay`` applies it at the same tick)."""
+
+    def tunables(self) -> list[Tunable]:
+        """Every parameter listed, with its value now; those with ``live=False`` only shown."""
+        ...
+
+    def set_tunable(self, name: str, value: float) -> None:
+        """Take ``value`` (checked against :meth:`Tunable.problem` before) from the next step on."""
         ...
 
 
@@ -391,7 +437,7 @@ def lacks(obj: object, protocol: type) -> list[str]:
 
 OPTIONAL: dict[str, tuple[type, ...]] = {
     "plant": (ChecksConfig, AdvancesTimeline, Summarizes, Plots, Px4Plant, MotorFaults, SensorFaults),
-    "law": (ChecksConfig, RecordsExtras, Px4Law, OperatingRef, SmoothPart),
+    "law": (ChecksConfig, RecordsExtras, Px4Law, OperatingRef, SmoothPart, Tunes),
 }
 """The optional hooks of each kind of plugin (the table in this module's docstring)."""
 

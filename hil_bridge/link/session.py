@@ -189,6 +189,17 @@ class Link:
         if self.joined and now - self.last_tx_ns > self.cfg.heartbeat_s * NS_PER_S:
             self.send_control("heartbeat")
 
+    def hold(self) -> None:
+        """One wait slice of a loop held between ticks (a paused lockstep clock): the peer's
+        heartbeats and ours, its timeout and the stop request, as any wait looks at them."""
+        msg = self.receive(time.monotonic_ns() + self._slice_ns)
+        if msg is None:
+            self._idle()
+        elif isinstance(msg, dict):
+            self._control(msg)
+        else:
+            self.counters["early"] += 1
+
     def _control(self, msg: Mapping[str, Any]) -> None:
         kind = msg["type"]
         if kind == "bye":

@@ -35,6 +35,7 @@ from hil_bridge.core.protocols import (
     RecordsExtras,
     SensorFaults,
     Timeline,
+    Tunes,
     hook,
 )
 from hil_bridge.core.records import (
@@ -50,6 +51,7 @@ from hil_bridge.core.records import PLANT_TIMING as PLANT_TIMING
 from hil_bridge.core.signals import SignalTable
 from hil_bridge.link.base import Interrupted, LinkError, PeerCompleted
 from hil_bridge.link.session import Link, open_link
+from hil_bridge.live.tap import NodeTap, every_ticks
 from hil_bridge.run.clock import START_DELAY_NS, PlacementError, apply_placement, wait_until
 from hil_bridge.run.offline import (
     CONTROLLER_BOARD,
@@ -208,6 +210,15 @@ class ControllerCore:
         extras = self._extras.extras_row(self.state) if self._extras is not None and self.extras else []
         return self.command_out(u), [tick, t, 0, *y, *ref, *u, *extras]
 
+    def retune(self, changes: Sequence[tuple[str, float]]) -> None:
+        """Parameter changes recorded by a live run (:class:`hil_bridge.core.protocols.Tunes`),
+        applied before a tick's step as the controller node applied them."""
+        tunes = hook(self.law, Tunes)
+        if tunes is None:
+            raise ValueError(f"{type(self.law).__name__} has no tunable parameters (protocols.Tunes)")
+        for name, value in changes:
+            tunes.set_tunable(name, value)
+
     def chain_stats(self) -> dict[str, Any]:
         return {"up": self.measure_in.inbox.impairment.stats(), "up_missing": self.measure_in.missing,
                 "controller_adc_saturations": sum(a.saturated for a in self.measure_in.adcs if a),
@@ -257,17 +268,24 @@ class Outcome:
         (out_dir / f"{self.role}.node.json").write_text(json.dumps(body, indent=1) + "\n")
 
 
-def simulate(cfg: Config, out_dir: Path) -> Outcome:
+def simulate(cfg: Config, out_dir: Path,
+             changes: dict[int, list[tuple[str, float]]] | None = None) -> Outcome:
     """The offline run (:mod:`hil_bridge.run.offline`) with its records: the compiled loop a
     pairing registers for the plant and the law when it knows the run's chains, else the
-    Python loop; both record the same rows."""
+    Python loop; both record the same rows. ``changes`` (tick -> [(parameter, value)], a live
+    run's, :func:`hil_bridge.live.tap.recorded_changes`) are applied before the law's step of
+    their tick, by the Python loop."""
     plant, ctrl = PlantCore(cfg), ControllerCore(cfg)
     model = plant.model
     prec = Recorder(out_dir / "plant", plant.columns, PLANT_TIMING, plant.groups)
     crec = Recorder(out_dir / "controller", ctrl.columns, CONTROLLER_TIMING, ctrl.groups)
     out = Outcome("offline")
     events = EventLog(out_dir / "events.jsonl", "offline")
-    loop = offline_loop(plant, ctrl, lambda e: events.emit(**e))
+    loop = (offline_loop(plant, ctrl, lambda e: events.emit(**e)) if not changes
+            else PythonLoop(plant, ctrl, lambda e: events.emit(**e), changes))
+    for tick, applied in sorted((changes or {}).items()):
+        for name, value in applied:
+            events.emit("param", tick=tick, name=name, value=value, replayed=True)
 
     def write(prows: np.ndarray, crows: np.ndarray) -> None:
         prec.write_block(prows)
@@ -340,8 +358,10 @@ def start_node(role: str, cfg: Config, out_dir: Path, cpu: int) -> tuple[EventLo
 
 def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
               loop: Callable[[Link, Outcome, StopFlag], None], rx: SignalTable, tx: SignalTable,
-              on_fault: Callable[[str], None], stats: Callable[[], dict[str, Any]]) -> Outcome:
-    """The shell both nodes share: placement, link, handshake, loop, the agreed end."""
+              on_fault: Callable[[str], None], stats: Callable[[], dict[str, Any]],
+              tap: NodeTap | None = None, tap_extra: Callable[[], dict[str, Any]] = dict) -> Outcome:
+    """The shell both nodes share: placement, link, handshake, loop, the agreed end (the live
+    view's ``tap``, if any, told how it ended)."""
     events, out, stop = start_node(role, cfg, out_dir, cpu)
     if out.code == int(Exit.CONFIG):
         out.write(out_dir)
@@ -356,6 +376,9 @@ def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
         return out
     events.emit("started", endpoint=endpoint, mode=cfg.run.mode, config_hash=cfg.hash)
     bye: str | None = None
+    if tap is not None:
+        tap.stats = lambda: {"link": dict(link.counters), "chains": stats(), **tap_extra()}
+        tap.set_state("handshake")
     try:
         link.handshake(cfg.resolved_shared, cfg.hash)
         events.emit("handshake", peer=link.peer_role)
@@ -379,6 +402,9 @@ def _run_node(role: str, cfg: Config, endpoint: str, out_dir: Path, cpu: int,
         out.frames = dict(link.counters)
         out.extra["chains"] = stats()
         link.close(reason=bye)
+        if tap is not None:
+            out.extra["tap"] = dict(tap.counters)
+            tap.close("ended", out.reason, out.ticks)
         out.write(out_dir)
         events.emit("exit", code=out.code, reason=out.reason, ticks=out.ticks, wall_s=out.wall_s)
     return out
@@ -392,12 +418,25 @@ def node_recorder(cfg: Config, base: Path, columns: SignalTable, timing: Sequenc
     return Recorder(base, columns, timing, meta, flush_bytes=flush)
 
 
-def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
+def node_tap(cfg: Config, role: str, prefix: str | None, columns: SignalTable, groups: dict[str, Any],
+             events: EventLog, tunes: Tunes | None = None) -> NodeTap | None:
+    """The live view's tap of a node (:mod:`hil_bridge.live.tap`), if ``prefix`` is given."""
+    if prefix is None:
+        return None
+    meta = {"columns": list(columns.names), "units": list(columns.units), "name": cfg.run.name,
+            "plant": cfg.resolved["plant"]["model"], "rate_hz": cfg.run.control_rate_hz,
+            "ticks": cfg.run.ticks, "mode": cfg.run.mode, **groups}
+    return NodeTap(prefix, role, meta, every_ticks(cfg.run.control_rate_hz), events, tunes,
+                   lockstep=cfg.run.mode == "lockstep")
+
+
+def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int, tap_prefix: str | None = None) -> Outcome:
     core = PlantCore(cfg)
     model = core.model
     rec = node_recorder(cfg, out_dir / "plant", core.columns, PLANT_TIMING, core.groups)
     events = EventLog(out_dir / "events.jsonl", "plant")
-    state: dict[str, Any] = {"x": model.initial_state(), "tick": 0}
+    state: dict[str, Any] = {"x": model.initial_state(), "tick": 0, "missed": 0}
+    tap = node_tap(cfg, "plant", tap_prefix, core.columns, core.groups, events)
 
     def loop(link: Link, out: Outcome, stop: StopFlag) -> None:
         rate, substeps, ticks = cfg.run.control_rate_hz, cfg.substeps, cfg.run.ticks
@@ -428,10 +467,15 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                     if realtime and lateness > NS_PER_S // rate:
                         missed = 1
                 timeline = core.timeline(k)
-                rec.write(core.row(k, x, timeline[0][1], lateness, rtt, missed))
+                row = core.row(k, x, timeline[0][1], lateness, rtt, missed)
+                rec.write(row)
+                if missed:
+                    state["missed"] += 1
                 x = core.advance(x, timeline, k)
                 state["x"], state["tick"] = x, k + 1
                 out.ticks = k + 1
+                if tap is not None and k + 1 >= tap.next:  # the live view: never waits, unless paused
+                    tap.after(k + 1, row, link.hold)
         finally:
             out.wall_s = time.perf_counter() - t0
 
@@ -442,16 +486,19 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
 
     try:
         return _run_node("plant", cfg, endpoint, out_dir, cpu, loop, rx=model.inputs, tx=model.outputs,
-                         on_fault=on_fault, stats=core.chain_stats)
+                         on_fault=on_fault, stats=core.chain_stats, tap=tap,
+                         tap_extra=lambda: {"missed": state["missed"]})
     finally:
         rec.close()
 
 
-def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
+def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int,
+                   tap_prefix: str | None = None) -> Outcome:
     core = ControllerCore(cfg)
     law = core.law
     rec = node_recorder(cfg, out_dir / "controller", core.columns, CONTROLLER_TIMING, core.groups)
     events = EventLog(out_dir / "events.jsonl", "controller")
+    tap = node_tap(cfg, "controller", tap_prefix, core.columns, core.groups, events, hook(law, Tunes))
 
     def loop(link: Link, out: Outcome, stop: StopFlag) -> None:
         # In real time the controller answers the newest frame: one the plant could not send,
@@ -473,6 +520,8 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
                 rec.write(row)
                 k += 1
                 out.ticks = k
+                if tap is not None and k >= tap.next:  # the live view; a change applies from tick k
+                    tap.after(k, row)
         except PeerCompleted as end:
             # The plant ran all its ticks while this node was behind: the run is complete, and
             # its ticks are the plant's (the ticks it jumped over have no row in its record).
@@ -485,6 +534,6 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
 
     try:
         return _run_node("controller", cfg, endpoint, out_dir, cpu, loop, rx=law.inputs, tx=law.outputs,
-                         on_fault=on_fault, stats=core.chain_stats)
+                         on_fault=on_fault, stats=core.chain_stats, tap=tap)
     finally:
         rec.close()

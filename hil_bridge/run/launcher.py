@@ -102,8 +102,45 @@ def _describe_exit(code: int) -> str:
     return f"exit {code}"
 
 
-def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
-    """Run both nodes to the end; returns the exit code of ``hil run``."""
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def start_view(run_dir: Path, port: int, env: dict[str, str],
+               verbose: bool = True) -> tuple[str, subprocess.Popen[bytes]]:
+    """The live view's server (``hil watch``) on 127.0.0.1:``port`` (0: a free one), reading the
+    nodes' taps under a private folder: (the tap prefix, the server's process)."""
+    folder = tempfile.mkdtemp(prefix="hil-tap-")
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    prefix = f"ipc://{folder}/tap"
+    port = port or free_port()
+    cmd = [sys.executable, "-m", "hil_bridge.cli", "watch", prefix, "--port", str(port)]
+    with open(run_dir / "view.log", "wb") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True, env=env)
+    if verbose:
+        print(f"live view: http://127.0.0.1:{port}/", flush=True)
+    return prefix, proc
+
+
+def stop_view(proc: subprocess.Popen[bytes], prefix: str) -> None:
+    """The view's server told to stop once the nodes said their last (bounded: then killed)."""
+    time.sleep(0.3)  # the nodes' last state reaches the pages
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    shutil.rmtree(os.path.dirname(prefix[len("ipc://"):]), ignore_errors=True)
+
+
+def launch(cfg: Config, run_dir: Path, verbose: bool = True, live: int | None = None) -> int:
+    """Run both nodes to the end; returns the exit code of ``hil run``. ``live``: serve the live
+    view on this port of 127.0.0.1 (0: a free one) while the run goes."""
     config_path = write_config(cfg, run_dir)
     endpoint = auto_endpoint(cfg, private=True)
     cpus = placement(cfg)
@@ -127,6 +164,10 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
     # through their environment, which only this user's processes can read, not their command line.
     env = {**os.environ, RUN_SECRET_ENV: new_run_secret()}
     interrupted: list[tuple[str, float]] = []
+    view: tuple[str, subprocess.Popen[bytes]] | None = None
+    if live is not None:
+        view = start_view(run_dir, live, {k: v for k, v in env.items() if k != RUN_SECRET_ENV}, verbose)
+        events.emit("live_view", pid=view[1].pid)
 
     def forward(signum: int, frame: FrameType | None) -> None:
         interrupted.append((signal.Signals(signum).name, time.monotonic()))
@@ -148,6 +189,8 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
                 mine = peer_endpoint(endpoint)  # the other end of a UDP pair
             cmd = [sys.executable, "-m", "hil_bridge.cli", role, str(config_path), "--out", str(run_dir),
                    "--endpoint", mine, "--cpu", str(cpus[role]), "--quiet"]
+            if view is not None:
+                cmd += ["--tap", view[0]]
             with open(run_dir / f"{role}.log", "wb") as log:
                 procs[role] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                                stdin=subprocess.DEVNULL, start_new_session=True, env=env)
@@ -176,6 +219,8 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True) -> int:
                                     why="it did not stop by itself")
                         p.send_signal(want)
     finally:
+        if view is not None:
+            stop_view(view[1], view[0])
         for s, h in old.items():
             signal.signal(s, h)
         private = endpoint.partition("://")[2] if cfg.link.endpoint == "auto" else ""

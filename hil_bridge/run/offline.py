@@ -111,12 +111,16 @@ class PythonLoop:
     and law. ``x`` is the plant state at the start of tick ``ticks``."""
 
     def __init__(self, plant: PlantCore, ctrl: ControllerCore,
-                 on_event: Callable[[dict[str, Any]], None] | None = None) -> None:
+                 on_event: Callable[[dict[str, Any]], None] | None = None,
+                 changes: dict[int, list[tuple[str, float]]] | None = None) -> None:
         self.plant, self.ctrl = plant, ctrl
         self.x: list[float] = plant.model.initial_state()
         self.ticks = 0
         self.on_event = on_event
         """Where the faults' starts and ends go (``events.jsonl``), if anywhere."""
+        self.changes = changes or {}
+        """Parameter changes of the law, applied before the step of their tick (a live run's,
+        replayed: ``hil sim --replay``)."""
 
     def run(self, n: int, write: Write) -> None:
         plant, ctrl = self.plant, self.ctrl
@@ -130,12 +134,15 @@ class PythonLoop:
 
         x = self.x
         faulty = bool(plant.faults)
+        changes = self.changes
         try:
             for k in range(n):
                 if faulty:
                     for e in plant.begin(k):
                         if self.on_event is not None:
                             self.on_event(e)
+                if changes and k in changes:
+                    ctrl.retune(changes[k])
                 wire_u, crow = ctrl.step(k, plant.outbound(x, k))
                 _extend(crows, crow, widths[1], "controller")
                 plant.inbound(k, wire_u)

@@ -134,13 +134,14 @@ def unix_pingpong(cpu_a: int, cpu_b: int, n: int, busy: bool) -> float:
     return rate
 
 
-def loop_run(overrides: list[str], mode: str = "lockstep", allow_fail: bool = False) -> dict[str, object]:
+def loop_run(overrides: list[str], mode: str = "lockstep", allow_fail: bool = False,
+             live: int | None = None) -> dict[str, object]:
     """One ``hil run`` of the quadrotor in a scratch folder; returns its summary figures (a failed
-    run raises, unless ``allow_fail``)."""
+    run raises, unless ``allow_fail``). ``live``: with the live view served on this port."""
     import json
     cfg = config.load(CONFIG, [f"run.mode={mode!r}", *overrides])
     with tempfile.TemporaryDirectory() as tmp:
-        code = launch(cfg, Path(tmp), verbose=False)
+        code = launch(cfg, Path(tmp), verbose=False, live=live)
         summary: dict[str, object] = json.loads((Path(tmp) / "summary.json").read_text())
         if code == 0:
             summary["per_tick"] = tick_shares(Path(tmp), float(summary["wall_s"]))  # type: ignore[arg-type]
@@ -170,6 +171,61 @@ def shares_line(shares: dict[str, float], bare_per_s: float) -> str:
     return (f"per tick {shares['tick']:.1f} us = plant {shares['plant']:.1f} + controller "
             f"{shares['controller']:.1f} + link {shares['link']:.1f} (the bare round trip {bare:.1f}, "
             f"the link's own calls and waits {shares['link'] - bare:+.1f})")
+
+
+def viewed_run(overrides: list[str], mode: str = "lockstep") -> dict[str, object]:
+    """:func:`loop_run` with the live view served and a page's worth of websocket client reading
+    everything it sends (in a thread of this process, as a browser would)."""
+    import threading
+
+    from websockets.exceptions import WebSocketException
+    from websockets.sync.client import connect
+
+    from hil_bridge.run.launcher import free_port
+    port, done = free_port(), threading.Event()
+    got = [0]
+
+    def page() -> None:
+        while not done.is_set():
+            try:
+                with connect(f"ws://127.0.0.1:{port}/ws", open_timeout=2) as ws:
+                    for _ in ws:
+                        got[0] += 1
+            except (OSError, WebSocketException):
+                time.sleep(0.1)
+
+    reader = threading.Thread(target=page, daemon=True)
+    reader.start()
+    try:
+        summary = loop_run(overrides, mode, live=port)
+    finally:
+        done.set()
+        reader.join(10)
+    if not got[0]:
+        raise RuntimeError("benchmark: the page got nothing from the live view")
+    return summary
+
+
+def live_rows(sim_s: float, rt_s: float, rounds: int) -> None:
+    """The live view's cost: lockstep runs with and without a viewer, interleaved; and a 1 kHz
+    real-time run each way."""
+    print(f"\n10. the live view: lockstep {sim_s:g} s runs with and without a viewer (the view's server and "
+          f"a page reading it), interleaved, {rounds} of each")
+    speed: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(rounds):
+        for viewed in (False, True):
+            run = viewed_run if viewed else loop_run
+            s = run([f"run.duration_s={sim_s}"])
+            speed[viewed].append(float(s["ticks"]) / float(s["wall_s"]))  # type: ignore[arg-type]
+    bare, seen = float(np.median(speed[False])), float(np.median(speed[True]))
+    print(f"   ticks/s, median: without {bare:.0f} ({', '.join(f'{v:.0f}' for v in speed[False])}); with "
+          f"{seen:.0f} ({', '.join(f'{v:.0f}' for v in speed[True])}): {seen / bare:.3f}x "
+          f"({'meets' if seen >= 0.95 * bare else 'misses'} the 0.95x goal)")
+    for viewed in (False, True):
+        s = (viewed_run if viewed else loop_run)([f"run.duration_s={rt_s}"], mode="realtime")
+        link: dict[str, float] = s["link"]  # type: ignore[assignment]
+        print(f"   real time, 1 kHz, {rt_s:g} s, {'with' if viewed else 'without'} a viewer: miss rate "
+              f"{link['miss_rate']:.4f}")
 
 
 def fifo_allowed() -> bool:
@@ -524,6 +580,9 @@ def main(quick: bool = False, only: str | None = None) -> int:
     if only == "startup":
         startup_rows(3 if quick else 7)
         return 0
+    if only == "live":
+        live_rows(sim_s, rt_s, 1 if quick else 3)
+        return 0
     print(f"hil bench ({'quick' if quick else 'full'}): {len(cpus)} CPUs, python {sys.version.split()[0]}")
 
     lockstep_rows(n_pp, sim_s, same, other if len(cpus) > 1 else same)
@@ -566,6 +625,7 @@ def main(quick: bool = False, only: str | None = None) -> int:
     print(f"   pool {d['pool']:.2f} runs/s; Dask {d['dask']:.2f} runs/s ({d['dask'] / d['pool']:.2f} of the "
           f"pool's); per-task overhead {d['overhead_s'] * 1e3:.2f} ms (no-op tasks on 2 workers); "
           f"the cluster started in {d['start_s']:.1f} s")
+    live_rows(sim_s, rt_s, 1 if quick else 3)
     return 0
 
 

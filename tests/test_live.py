@@ -1,0 +1,329 @@
+"""The live view: the nodes' tap never blocks, a page's bad request is refused with the reason and
+nothing sent, a parameter change is applied at a tick and replays offline bit for bit, a viewer
+that leaves changes nothing; and the page itself in Debian's chromium, driven by Playwright."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import pytest
+import zmq
+
+from conftest import QUAD, ROOT, Processes, events, free_tcp_port, hil, wait_for
+from hil_bridge.core.protocols import Tunable
+from hil_bridge.core.records import EventLog
+from hil_bridge.live.server import Hub
+from hil_bridge.live.tap import TAP_HWM, NodeTap, tap_endpoints
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+VENDORED = ROOT / "hil_bridge/live/static/vendor/uPlot.iife.min.js"
+
+
+@pytest.fixture
+def prefix() -> Iterator[str]:
+    folder = tempfile.mkdtemp(prefix="hil-test-tap-")
+    try:
+        yield f"ipc://{folder}/tap"
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+class Gains:
+    """A law's tunable side, as small as it gets: one live gain, one fixed."""
+
+    def __init__(self) -> None:
+        self.kp = 1.0
+
+    def tunables(self) -> list[Tunable]:
+        return [Tunable("params.kp", self.kp, 0.0, 10.0), Tunable("vehicle.mass_kg", 0.5, 0.0, 10.0, "kg",
+                                                                  live=False)]
+
+    def set_tunable(self, name: str, value: float) -> None:
+        self.kp = value
+
+
+def test_the_tap_drops_and_counts_when_nobody_reads_or_the_reader_lags(prefix: str, tmp_path: Path) -> None:
+    tap = NodeTap(prefix, "plant", {}, 1, EventLog(tmp_path / "events.jsonl", "plant"))
+    try:
+        for done in range(1, 51):  # nobody connected: every message dropped, none waited for
+            tap.after(done, [float(done)])
+        assert tap.counters["published"] == 0 and tap.counters["dropped"] > 50
+        ctx = zmq.Context()
+        reader = ctx.socket(zmq.PULL)
+        reader.setsockopt(zmq.RCVHWM, 1)
+        reader.connect(tap_endpoints(prefix, "plant")[0])
+        wait_for(lambda: (tap.publish("ping"), tap.counters["published"])[1] > 0, 10, "the reader to connect")
+        dropped = tap.counters["dropped"]
+        for done in range(51, 51 + 20 * TAP_HWM):  # a reader that reads nothing: queues fill, then drops
+            tap.after(done, [float(done)])
+        assert tap.counters["dropped"] > dropped
+        assert reader.poll(1000) and msgpack.unpackb(reader.recv())["role"] == "plant"
+        reader.close(0)
+        ctx.term()
+    finally:
+        tap.close("ended", "test", 0)
+
+
+def test_the_node_refuses_and_counts_bad_requests_and_applies_a_good_one(prefix: str, tmp_path: Path) -> None:
+    log = EventLog(tmp_path / "events.jsonl", "controller")
+    law = Gains()
+    tap = NodeTap(prefix, "controller", {}, 1, log, law)
+    ctx = zmq.Context()
+    push = ctx.socket(zmq.PUSH)
+    push.connect(tap_endpoints(prefix, "controller")[1])
+    try:
+        bad = [b"\xc1\xff garbage", msgpack.packb([1, 2]), msgpack.packb({"op": "pause"}),
+               msgpack.packb({"op": "set", "name": "params.nope", "value": 1.0}),
+               msgpack.packb({"op": "set", "name": "params.kp", "value": 11.0}),
+               msgpack.packb({"op": "set", "name": "params.kp", "value": "2"}),
+               msgpack.packb({"op": "set", "name": "vehicle.mass_kg", "value": 0.6})]
+        for raw in bad:
+            push.send(raw)
+        push.send(msgpack.packb({"op": "set", "name": "params.kp", "value": 2.5}))
+        hostile = ctx.socket(zmq.PUSH)
+        hostile.connect(tap_endpoints(prefix, "controller")[1])
+        hostile.send(b"x" * 10_000)  # over the request size: libzmq cuts that sender, no one else
+        done = 0
+        while tap.counters["requests"] < len(bad) + 1:
+            done += 1
+            tap.after(done, [0.0])
+            assert done < 100_000, tap.counters
+        assert law.kp == 2.5
+        assert tap.counters["malformed"] == 2 and tap.counters["refused_op"] == 1
+        assert tap.counters["refused_set"] == 4
+        params = [e for e in events(tmp_path) if e["event"] == "param"]
+        assert [(e["name"], e["value"], e["old"]) for e in params] == [("params.kp", 2.5, 1.0)]
+        assert params[0]["tick"] == done
+        hostile.close(0)
+    finally:
+        push.close(0)
+        ctx.term()
+        tap.close("ended", "test", 0)
+
+
+def hub_with(mode: str = "lockstep") -> Hub:
+    hub = Hub()
+    hub.meta = {"controller": {"tunables": [vars(t) for t in Gains().tunables()]},
+                "plant": {"mode": mode}}
+    return hub
+
+
+@pytest.mark.parametrize(("request_", "reason"), [
+    ({"op": "set", "name": "params.nope", "value": 1.0}, "unknown parameter 'params.nope'"),
+    ({"op": "set", "name": "params.kp", "value": 10.5}, "expects a value in [0, 10]"),
+    ({"op": "set", "name": "params.kp", "value": "abc"}, "expects a number, got 'abc'"),
+    ({"op": "set", "name": "params.kp", "value": True}, "expects a number"),
+    ({"op": "set", "name": "vehicle.mass_kg", "value": 0.6}, "cannot change while the loop runs"),
+    ({"op": "step", "n": 0}, "step expects a whole number of ticks >= 1"),
+    ({"op": "launch"}, "unknown request 'launch'"),
+    ("pause", "expected a request with an op"),
+])
+def test_the_server_refuses_a_bad_request_with_its_reason(request_: Any, reason: str) -> None:
+    role, why = hub_with().problem(request_)
+    assert role is None and why is not None and reason in why
+
+
+def test_the_server_passes_a_good_request_to_its_node_and_holds_no_real_time_clock() -> None:
+    assert hub_with().problem({"op": "set", "name": "params.kp", "value": 3}) == ("controller", None)
+    assert hub_with().problem({"op": "step", "n": 5}) == ("plant", None)
+    role, why = hub_with("realtime").problem({"op": "pause"})
+    assert role is None and why is not None and "only a lockstep run's clock" in why
+
+
+# -- end to end: hil run --live, a websocket client ---------------------------------------------------
+
+
+def start_live(procs: Processes, run: Path, port: int, duration_s: float) -> subprocess.Popen[str]:
+    return procs.start("run", str(QUAD), "--set", f"run.duration_s={duration_s}", "--live", str(port),
+                       "--out", str(run))
+
+
+def ws_connect(port: int, timeout: float = 60) -> Any:
+    from websockets.sync.client import connect
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            return connect(f"ws://127.0.0.1:{port}/ws", open_timeout=5)
+        except OSError:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.2)
+
+
+def until(ws: Any, want: Any, timeout: float = 120) -> dict[str, Any]:
+    """Read the server's messages until ``want(message)``; return that message."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        msg = json.loads(ws.recv(timeout=end - time.monotonic()))
+        for m in msg["messages"] if msg["t"] == "batch" else [msg]:
+            if want(m):
+                return m  # type: ignore[no-any-return]
+    raise AssertionError("timed out")
+
+
+def test_a_change_is_applied_at_a_tick_and_replays_bit_for_bit_and_a_viewer_leaving_changes_nothing(
+        procs: Processes, tmp_path: Path) -> None:
+    run, port = tmp_path / "run", free_tcp_port()
+    launcher = start_live(procs, run, port, 10.0)
+    with ws_connect(port) as ws:
+        until(ws, lambda m: m.get("t") == "meta" and m["role"] == "controller")
+        ws.send(json.dumps({"op": "pause"}))  # held, so that the change lands mid-run however fast it goes
+        until(ws, lambda m: m.get("state") == "paused")
+        ws.send(json.dumps({"op": "set", "name": "params.z.kp", "value": 9.0}))
+        ws.send(json.dumps({"op": "set", "name": "params.z.kp", "value": 1e6}))  # refused: never sent
+        assert until(ws, lambda m: m["t"] in ("sent", "refused"))["t"] == "sent"
+        assert "expects a value in" in until(ws, lambda m: m["t"] in ("sent", "refused"))["reason"]
+        ws.send(json.dumps({"op": "resume"}))
+        applied = until(ws, lambda m: m.get("t") == "applied")
+    # the viewer leaves mid-run (the with block closes its websocket) ...
+    view = next(int(e["pid"]) for e in events(run) if e["event"] == "live_view")  # type: ignore[call-overload]
+    os.kill(view, signal.SIGKILL)  # ... and so does the server: the tap just drops
+    left = time.time()
+    assert launcher.wait(300) == 0, launcher.communicate()
+    ended = next(e for e in events(run) if e["source"] == "plant" and e["event"] == "exit")
+    assert float(ended["wall_time"]) > left  # type: ignore[arg-type]  # they left while it ran
+    params = [e for e in events(run) if e["event"] == "param"]
+    assert [(e["tick"], e["name"], e["value"]) for e in params] == [(applied["tick"], "params.z.kp", 9.0)]
+    assert 0 < applied["tick"] < 10_000
+    replay, plain = tmp_path / "replay", tmp_path / "plain"
+    assert hil("sim", str(QUAD), "--set", "run.duration_s=10.0", "--replay", str(run), "--out",
+               str(replay)).returncode == 0
+    assert hil("compare", str(replay), str(run), "--exact").returncode == 0
+    assert hil("sim", str(QUAD), "--set", "run.duration_s=10.0", "--out", str(plain)).returncode == 0
+    assert hil("compare", str(plain), str(run), "--exact").returncode == 1  # the change did change it
+
+
+def test_replay_refuses_a_run_of_another_configuration(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "events.jsonl").write_text(json.dumps({"source": "plant", "event": "started",
+                                                  "config_hash": "0123456789abcdef"}) + "\n")
+    done = hil("sim", str(QUAD), "--set", "run.duration_s=0.01", "--replay", str(run), "--out",
+               str(tmp_path / "out"))
+    assert done.returncode == 2 and "--replay" in done.stderr and "0123456789abcdef" in done.stderr
+
+
+# -- in a real browser -----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[Any]:
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"no browser: {CHROMIUM} is missing (make setup installs Debian's chromium as root)")
+    if not VENDORED.exists():
+        pytest.skip(f"{VENDORED} is missing: make setup vendors uPlot from npm")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("playwright is not installed (pip install -e '.[dev]')")
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def tick(page: Any) -> int:
+    return int(page.inner_text("#tick"))
+
+
+def test_the_page_shows_a_lockstep_run_and_steers_it(browser: Any, procs: Processes, tmp_path: Path) -> None:
+    run, port = tmp_path / "run", free_tcp_port()
+    launcher = start_live(procs, run, port, 600.0)
+    page = browser.new_page(viewport={"width": 1300, "height": 900})
+    try:
+        wait_for(lambda: _opens(page, port), 60, "the page to open")
+        page.wait_for_function("document.querySelector('#state-plant').textContent === 'running'",
+                               timeout=120_000)
+        first = tick(page)
+        page.wait_for_function(f"Number(document.querySelector('#tick').textContent) > {first}")
+        assert page.locator(".chart canvas").count() >= 5  # the quadrotor's panels, drawn
+        assert page.evaluate("hil.rows.plant.length") > 0
+
+        # bad input: refused on the page with the reason
+        row = page.locator("#params tr[data-name='params.z.kp']")
+        for value, reason in (("1e9", "expects a value in"), ("abc", "expects a number")):
+            row.locator(".pvalue").fill(value)
+            row.locator("button").click()
+            page.wait_for_function(f"document.querySelector('#message').textContent.includes({reason!r})")
+        fixed = page.locator("#params tr[data-name='vehicle.mass_kg']")
+        fixed.locator("button").click()
+        page.wait_for_function("document.querySelector('#message').textContent.includes('cannot change')")
+        other = page.locator("#params tr[data-name='']")
+        other.locator(".pname").fill("params.q.kp")
+        other.locator(".pvalue").fill("1")
+        other.locator("button").click()
+        page.wait_for_function("document.querySelector('#message').textContent.includes('unknown parameter')")
+        assert not [e for e in events(run) if e["event"] == "param"]
+
+        # a good change reaches the controller and appears in events
+        row.locator(".pvalue").fill("4.5")
+        row.locator("button").click()
+        page.wait_for_function("document.querySelector('#applied').textContent.includes('params.z.kp')")
+        wait_for(lambda: [e["value"] for e in events(run) if e["event"] == "param"] == [4.5], 30,
+                 "the change in events.jsonl")
+
+        # pause, step, resume
+        page.click("#pause")
+        page.wait_for_function("document.querySelector('#state-plant').textContent === 'paused'")
+        held = tick(page)
+        page.fill("#step-n", "25")
+        page.click("#step")
+        page.wait_for_function(f"Number(document.querySelector('#tick').textContent) === {held + 25}")
+        page.wait_for_function("document.querySelector('#state-plant').textContent === 'paused'")
+        page.fill("#step-n", "x")
+        page.click("#step")
+        page.wait_for_function("document.querySelector('#message').textContent.includes('whole number')")
+        assert tick(page) == held + 25
+        page.click("#resume")
+        page.wait_for_function(f"Number(document.querySelector('#tick').textContent) > {held + 25}")
+        page.screenshot(path=str(tmp_path / "live.png"))
+        if os.environ.get("HIL_SCREENSHOT"):  # the README's picture: HIL_SCREENSHOT=docs/live.png
+            page.screenshot(path=os.environ["HIL_SCREENSHOT"])
+        assert (tmp_path / "live.png").stat().st_size > 10_000
+    finally:
+        page.close()
+        launcher.send_signal(signal.SIGINT)
+        launcher.communicate(timeout=60)
+    assert [e["tick"] for e in events(run) if e["event"] == "param"]  # recorded with its tick
+
+
+def _opens(page: Any, port: int) -> bool:
+    try:
+        page.goto(f"http://127.0.0.1:{port}/", timeout=5000)
+        return True
+    except Exception:
+        return False
+
+
+def test_a_finished_run_opens_with_a_time_cursor(browser: Any, procs: Processes, tmp_path: Path) -> None:
+    run, port = tmp_path / "run", free_tcp_port()
+    assert hil("sim", str(QUAD), "--set", "run.duration_s=2.0", "--out", str(run)).returncode == 0
+    viewer = procs.start("view", str(run), "--port", str(port))
+    page = browser.new_page(viewport={"width": 1300, "height": 900})
+    try:
+        wait_for(lambda: _opens(page, port), 60, "the page to open")
+        page.wait_for_function("hil.charts.length >= 5")
+        assert "completed" in page.inner_text("#state-plant")
+        page.locator("#cursor").fill("250")
+        page.wait_for_function("document.querySelector('#cursor-t').textContent.startsWith('t = 0.5')")
+        assert page.locator("#cursor-values tr").count() > 5
+        page.screenshot(path=str(tmp_path / "view.png"))
+    finally:
+        page.close()
+        viewer.send_signal(signal.SIGINT)
+        viewer.communicate(timeout=30)
+
