@@ -23,7 +23,7 @@ from conftest import QUAD, ROOT, Processes, events, free_tcp_port, hil, wait_for
 from hil_bridge.core.protocols import Tunable
 from hil_bridge.core.records import EventLog
 from hil_bridge.live.server import Hub
-from hil_bridge.live.tap import TAP_HWM, NodeTap, tap_endpoints
+from hil_bridge.live.tap import BATCH_ROWS, TAP_HWM, NodeTap, tap_endpoints
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -57,17 +57,18 @@ class Gains:
 def test_the_tap_drops_and_counts_when_nobody_reads_or_the_reader_lags(prefix: str, tmp_path: Path) -> None:
     tap = NodeTap(prefix, "plant", {}, 1, EventLog(tmp_path / "events.jsonl", "plant"))
     try:
-        for done in range(1, 51):  # nobody connected: every message dropped, none waited for
-            tap.after(done, [float(done)])
-        assert tap.counters["published"] == 0 and tap.counters["dropped"] > 50
+        row = [0.0] * 40
+        for done in range(1, 501):  # nobody connected: every message dropped, none waited for
+            tap.after(done, row)
+        assert tap.counters["published"] == 0 and tap.counters["dropped"] >= 500 // BATCH_ROWS
         ctx = zmq.Context()
         reader = ctx.socket(zmq.PULL)
         reader.setsockopt(zmq.RCVHWM, 1)
         reader.connect(tap_endpoints(prefix, "plant")[0])
         wait_for(lambda: (tap.publish("ping"), tap.counters["published"])[1] > 0, 10, "the reader to connect")
         dropped = tap.counters["dropped"]
-        for done in range(51, 51 + 20 * TAP_HWM):  # a reader that reads nothing: queues fill, then drops
-            tap.after(done, [float(done)])
+        for done in range(501, 501 + 400 * TAP_HWM):  # a reader that reads nothing: queues fill, then drops
+            tap.after(done, row)
         assert tap.counters["dropped"] > dropped
         assert reader.poll(1000) and msgpack.unpackb(reader.recv())["role"] == "plant"
         reader.close(0)
@@ -213,6 +214,19 @@ def test_replay_refuses_a_run_of_another_configuration(tmp_path: Path) -> None:
     done = hil("sim", str(QUAD), "--set", "run.duration_s=0.01", "--replay", str(run), "--out",
                str(tmp_path / "out"))
     assert done.returncode == 2 and "--replay" in done.stderr and "0123456789abcdef" in done.stderr
+
+
+@pytest.mark.parametrize(("args", "names"), [
+    (["plant", str(QUAD), "--tap", "tcp://127.0.0.1:5999"], ("--tap", "expected ipc://PATH")),
+    (["controller", str(QUAD), "--tap", "ipc:///no/such/folder/tap"], ("--tap", "/no/such/folder")),
+    (["watch", "ipc://" + "/tmp/" + "x" * 120], ("a unix socket's limit",)),
+    (["view", "/no/such/run"], ("/no/such/run", "expected a run folder")),
+    (["run", str(QUAD), "--live", "70000"], ("--live", "expected a TCP port")),
+])
+def test_a_bad_tap_run_or_port_is_refused_naming_it(args: list[str], names: tuple[str, ...]) -> None:
+    done = hil(*args, timeout=60)
+    assert done.returncode == 2 and all(n in done.stderr for n in names), done.stderr
+    assert "Traceback" not in done.stderr
 
 
 # -- in a real browser -----------------------------------------------------------------------------

@@ -19,6 +19,7 @@ import asyncio
 import contextlib
 import json
 import math
+import time
 from collections import deque
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -50,6 +51,10 @@ VIEW_POINTS = 4000
 """Rows of a finished run sent to the page (the record thinned evenly)."""
 MAX_PAGE_BYTES = 4096
 """A page's request is small; a larger one is refused."""
+PAGE_ROWS_PER_S = 200
+"""Rows of each node a page gets per second of wall time at most: a lockstep run going 20 times
+faster than real time sends 2000 a second; the server passes every 2nd, 4th, ... row of the
+same ticks for both nodes (the stride a power of two, set once a second)."""
 
 
 def _finite_tree(value: dict[str, Any]) -> dict[str, Any]:
@@ -85,6 +90,10 @@ class Hub:
         self.inbound: dict[str, zmq.asyncio.Socket] = {}
         self.outbound: dict[str, zmq.asyncio.Socket] = {}
         self.view: dict[str, Any] | None = None
+        self.stride = 1
+        """Rows passed to the pages: one tap row in ``stride`` (:data:`PAGE_ROWS_PER_S`)."""
+        self._arrived = 0
+        self._since = 0.0
 
     # -- the nodes' side ------------------------------------------------------------------
     def connect(self) -> None:
@@ -126,10 +135,33 @@ class Hub:
         elif kind == "stats":
             self.stats[role] = msg
         elif kind == "rows":
-            self.rows[role].append([msg.get("tick"), msg.get("row")])
+            rows = msg.get("rows")
+            if not isinstance(rows, list):
+                self.counters["malformed"] += 1
+                return
+            msg["rows"] = [r for r in rows if isinstance(r, list) and r and self._passes(role, r[0])]
+            self.rows[role].extend([r[0], r] for r in msg["rows"])
         elif kind == "applied":
             self.applied.append(msg)
         self.pending.append(msg)
+
+    def _passes(self, role: str, tick: object) -> bool:
+        """Whether a row (of ``tick``) goes to the pages (the same ticks of both nodes pass)."""
+        every = self.meta.get(role, {}).get("every")
+        if not isinstance(tick, (int, float)) or not isinstance(every, int) or every < 1:
+            return True
+        tick = int(tick) + 1
+        if role == "plant":
+            self._arrived += 1
+            now = time.monotonic()
+            if now - self._since >= 1.0:
+                rate = self._arrived / (now - self._since) if self._since else 0.0
+                self._arrived, self._since = 0, now
+                while rate / self.stride > PAGE_ROWS_PER_S:
+                    self.stride *= 2
+                while self.stride > 1 and rate / (self.stride // 2) <= PAGE_ROWS_PER_S:
+                    self.stride //= 2
+        return (tick // every) % self.stride == 0
 
     async def ask_meta(self) -> None:
         """Ask each node for its meta until it has answered (a node may start after the view)."""

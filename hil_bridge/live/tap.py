@@ -42,6 +42,11 @@ STATS_EVERY_NS = NS_PER_S // 2
 """How often a running node publishes its counters and state (wall time)."""
 ROWS_PER_S = 100
 """Rows per second of virtual time a tap publishes (every ``control_rate_hz // 100`` ticks)."""
+IPC_PATH_MAX = 107
+"""The longest path of a unix socket file (sun_path less its NUL)."""
+BATCH_ROWS = 10
+"""Rows a tap sends in one message, and how many of its calls pass between two looks at the
+view's requests: one message and two socket queries every ``10 * every`` ticks."""
 HOLD_SLICE_MS = 50
 """A paused node's wait for the view's next request, between the link's heartbeats."""
 
@@ -63,7 +68,10 @@ def prefix_problem(prefix: str) -> str | None:
     files, in a private folder, let only this user steer a node."""
     if not prefix.startswith("ipc://") or len(prefix) <= len("ipc://"):
         return f"expected ipc://PATH (a path prefix on this machine), got {prefix!r}"
-    folder = Path(prefix[len("ipc://"):]).parent
+    path = prefix[len("ipc://"):]
+    if len(f"{path}.controller.out".encode()) > IPC_PATH_MAX:
+        return f"expected a path of at most {IPC_PATH_MAX - 15} bytes (a unix socket's limit), got {path!r}"
+    folder = Path(path).parent
     if not folder.is_dir():
         return f"expected ipc://PATH in an existing folder; {folder} is not one"
     return None
@@ -97,6 +105,7 @@ class NodeTap:
         self.hold_at: int | None = None
         """Stepping: the tick count at which to pause again."""
         self._stats_ns = 0
+        self._batch: list[Sequence[float]] = []
         self._sent_meta = False
         self._meta_asked = False
         """Until the view has asked for the meta once, it goes out with every stats message (the
@@ -118,7 +127,11 @@ class NodeTap:
 
     # -- publishing ------------------------------------------------------------------------
     def publish(self, kind: str, **fields: Any) -> None:
-        """Send one message, or drop it (counted) if nobody takes it now: never waits."""
+        """Send one message, or drop it (counted) if nobody takes it now: never waits. (Asking the
+        socket first is cheaper than the exception a refused send raises: about 1 us against 10.)"""
+        if not self.out.get(zmq.EVENTS) & zmq.POLLOUT:
+            self.counters["dropped"] += 1
+            return
         try:
             self.out.send(msgpack.packb({"t": kind, "role": self.role, **fields}), zmq.NOBLOCK)
             self.counters["published"] += 1
@@ -141,11 +154,19 @@ class NodeTap:
         """``done`` ticks are complete and ``row`` is the last one's record row: publish it, take
         the view's requests, and, paused, hold here (``hold``: the link's keep-alive) until told
         to go on."""
+        self.next = (done // self.every + 1) * self.every  # both nodes on the same ticks, a step or not
+        self._batch.append(row)
+        stepped = self.hold_at is not None and done >= self.hold_at
+        if len(self._batch) < BATCH_ROWS and not stepped and not self.paused:
+            if self.hold_at is not None:
+                self.next = min(self.next, self.hold_at)
+            return
         if not self._sent_meta:
             self._sent_meta = True
             self.publish_meta()
             self.set_state("running", tick=done)
-        self.publish("rows", tick=done, row=list(row))
+        self.publish("rows", tick=done, rows=self._batch)
+        self._batch = []
         self._take(done)
         if self.hold_at is not None and done >= self.hold_at:
             self.hold_at, self.paused = None, True
@@ -157,7 +178,6 @@ class NodeTap:
             if not self._meta_asked:
                 self.publish_meta()
             self.publish_stats(done)
-        self.next = done + self.every
         if self.hold_at is not None:
             self.next = min(self.next, self.hold_at)
 
@@ -172,7 +192,7 @@ class NodeTap:
 
     def _take(self, done: int) -> None:
         """Every request waiting now, none waited for."""
-        while True:
+        while self.inp.get(zmq.EVENTS) & zmq.POLLIN:
             try:
                 raw = self.inp.recv(zmq.NOBLOCK)
             except zmq.Again:
@@ -233,7 +253,9 @@ class NodeTap:
         return next((t for t in self.tunes.tunables() if t.name == name), None)
 
     def close(self, state: str, reason: str, done: int) -> None:
-        """The node's last word (its end and why), then the sockets closed."""
+        """The node's last word (its last rows, its end and why), then the sockets closed."""
+        if self._batch:
+            self.publish("rows", tick=done, rows=self._batch)
         self.publish_stats(done)
         self.set_state(state, reason=reason, tick=done)
         self.out.setsockopt(zmq.LINGER, 200)  # a reader that is there gets the end

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import atexit
+import contextlib
 import json
 import os
 import shutil
@@ -109,10 +110,11 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
-def start_view(run_dir: Path, port: int, env: dict[str, str],
+def start_view(run_dir: Path, port: int, env: dict[str, str], node_cpus: set[int],
                verbose: bool = True) -> tuple[str, subprocess.Popen[bytes]]:
     """The live view's server (``hil watch``) on 127.0.0.1:``port`` (0: a free one), reading the
-    nodes' taps under a private folder: (the tap prefix, the server's process)."""
+    nodes' taps under a private folder: (the tap prefix, the server's process). It runs on the
+    CPUs the nodes are not placed on, where there are any (its work is the page's, not the loop's)."""
     folder = tempfile.mkdtemp(prefix="hil-tap-")
     atexit.register(shutil.rmtree, folder, ignore_errors=True)
     prefix = f"ipc://{folder}/tap"
@@ -121,6 +123,10 @@ def start_view(run_dir: Path, port: int, env: dict[str, str],
     with open(run_dir / "view.log", "wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, env=env)
+    free = set(os.sched_getaffinity(0)) - node_cpus
+    if free and -1 not in node_cpus:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(proc.pid, free)
     if verbose:
         print(f"live view: http://127.0.0.1:{port}/", flush=True)
     return prefix, proc
@@ -166,7 +172,8 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True, live: int | None = 
     interrupted: list[tuple[str, float]] = []
     view: tuple[str, subprocess.Popen[bytes]] | None = None
     if live is not None:
-        view = start_view(run_dir, live, {k: v for k, v in env.items() if k != RUN_SECRET_ENV}, verbose)
+        view = start_view(run_dir, live, {k: v for k, v in env.items() if k != RUN_SECRET_ENV},
+                          set(cpus.values()), verbose)
         events.emit("live_view", pid=view[1].pid)
 
     def forward(signum: int, frame: FrameType | None) -> None:

@@ -239,7 +239,7 @@ function take(msg) {
     }
     case "rows": {
       const r = hil.rows[role];
-      r.push([msg.row[0], msg.row]);
+      for (const row of msg.rows) r.push([row[0], row]);
       if (r.length > KEEP * 1.2) r.splice(0, r.length - KEEP);
       break;
     }
