@@ -71,8 +71,7 @@ def test_the_tap_drops_and_counts_when_nobody_reads_or_the_reader_lags(prefix: s
             tap.after(done, row)
         assert tap.counters["dropped"] > dropped
         assert reader.poll(1000) and msgpack.unpackb(reader.recv())["role"] == "plant"
-        reader.close(0)
-        ctx.term()
+        ctx.destroy(linger=0)
     finally:
         tap.close("ended", "test", 0)
 
@@ -107,10 +106,8 @@ def test_the_node_refuses_and_counts_bad_requests_and_applies_a_good_one(prefix:
         params = [e for e in events(tmp_path) if e["event"] == "param"]
         assert [(e["name"], e["value"], e["old"]) for e in params] == [("params.kp", 2.5, 1.0)]
         assert params[0]["tick"] == done
-        hostile.close(0)
     finally:
-        push.close(0)
-        ctx.term()
+        ctx.destroy(linger=0)  # every socket of the test's, closed
         tap.close("ended", "test", 0)
 
 
