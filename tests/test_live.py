@@ -19,7 +19,7 @@ import msgpack
 import pytest
 import zmq
 
-from conftest import QUAD, ROOT, Processes, events, free_tcp_port, hil, wait_for
+from conftest import QUAD, ROOT, Processes, events, free_tcp_port, hil, outcome, wait_for
 from hil_bridge.core.protocols import Tunable
 from hil_bridge.core.records import EventLog
 from hil_bridge.live.server import Hub
@@ -310,6 +310,10 @@ def test_the_page_shows_a_lockstep_run_and_steers_it(browser: Any, procs: Proces
         launcher.send_signal(signal.SIGINT)
         launcher.communicate(timeout=60)
     assert [e["tick"] for e in events(run) if e["event"] == "param"]  # recorded with its tick
+    # the bad requests were refused by the server: none reached a node (which would count it)
+    assert not outcome(run, "controller")["tap"].get("refused_set")
+    assert not outcome(run, "plant")["tap"].get("refused_clock")
+    assert outcome(run, "controller")["tap"]["requests"] >= 1
 
 
 def _opens(page: Any, port: int) -> bool:
