@@ -25,7 +25,7 @@ from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import msgpack
 import zmq
@@ -129,7 +129,7 @@ class NodeTap:
     def publish(self, kind: str, **fields: Any) -> None:
         """Send one message, or drop it (counted) if nobody takes it now: never waits. (Asking the
         socket first is cheaper than the exception a refused send raises: about 1 us against 10.)"""
-        if not self.out.get(zmq.EVENTS) & zmq.POLLOUT:
+        if not cast(int, self.out.get(zmq.EVENTS)) & zmq.POLLOUT:
             self.counters["dropped"] += 1
             return
         try:
@@ -192,7 +192,7 @@ class NodeTap:
 
     def _take(self, done: int) -> None:
         """Every request waiting now, none waited for."""
-        while self.inp.get(zmq.EVENTS) & zmq.POLLIN:
+        while cast(int, self.inp.get(zmq.EVENTS)) & zmq.POLLIN:
             try:
                 raw = self.inp.recv(zmq.NOBLOCK)
             except zmq.Again:
