@@ -34,6 +34,10 @@ START_FAILURES = frozenset({int(Exit.CONFIG), int(Exit.ENDPOINT)})
 GRACE_S = 3.0
 """After one node fails, how long beyond the link timeout the other may take to notice."""
 
+VIEW_START_S = 20.0
+"""How long ``hil run --live`` waits for the view's server to listen before starting the nodes
+anyway (the page then misses the first rows)."""
+
 
 def new_run_dir(cfg: Config, out: str | None) -> Path:
     """``out`` if given (refused if it already holds a run), else a fresh folder under run.out_dir.
@@ -127,6 +131,14 @@ def start_view(run_dir: Path, port: int, env: dict[str, str], node_cpus: set[int
     if free and -1 not in node_cpus:
         with contextlib.suppress(OSError):
             os.sched_setaffinity(proc.pid, free)
+    # Up before the nodes start: the page gets the run from its first rows, and the server's own
+    # start-up (its imports, a second of CPU) is not paid while the loop runs.
+    give_up = time.monotonic() + VIEW_START_S
+    while proc.poll() is None and time.monotonic() < give_up:
+        with socket.socket() as probe:
+            if probe.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        time.sleep(0.05)
     if verbose:
         print(f"live view: http://127.0.0.1:{port}/", flush=True)
     return prefix, proc
