@@ -301,6 +301,7 @@ def test_the_page_shows_a_lockstep_run_and_steers_it(browser: Any, procs: Proces
         assert tick(page) == held + 25
         page.click("#resume")
         page.wait_for_function(f"Number(document.querySelector('#tick').textContent) > {held + 25}")
+        page.evaluate("document.querySelector('#params-wrap').scrollLeft = 0")
         page.screenshot(path=str(tmp_path / "live.png"))
         if os.environ.get("HIL_SCREENSHOT"):  # the README's picture: HIL_SCREENSHOT=docs/live.png
             page.screenshot(path=os.environ["HIL_SCREENSHOT"])
