@@ -266,7 +266,7 @@ def _serve(args: argparse.Namespace, prefix: str | None = None, view: dict[str, 
     from hil_bridge.run.launcher import free_port
     hub = Hub(prefix)
     hub.view = view
-    serve(hub, args.port or free_port())
+    serve(hub, args.port or free_port(), exit_with=getattr(args, "exit_with", None))
     return int(Exit.OK)
 
 
@@ -493,6 +493,7 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("watch", help="serve the live view of nodes started with --tap ipc://PATH")
     p.add_argument("prefix", metavar="ipc://PATH")
+    p.add_argument("--exit-with", type=int, metavar="PID", help=argparse.SUPPRESS)  # hil run's launcher
     p.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
     p.set_defaults(func=cmd_watch)
 

@@ -19,6 +19,9 @@ import asyncio
 import contextlib
 import json
 import math
+import os
+import signal
+import threading
 import time
 from collections import deque
 from collections.abc import AsyncIterator
@@ -291,6 +294,18 @@ def load_view(run: Path) -> dict[str, Any]:
                     "panels": panels_for(plant)})
 
 
+def _exit_with(pid: int) -> None:
+    while True:
+        time.sleep(1.0)
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            os.kill(os.getpid(), signal.SIGINT)  # uvicorn's own orderly stop
+            return
+        except PermissionError:
+            continue
+
+
 def app(hub: Hub) -> Starlette:
     """The page, its files and its websocket, around ``hub``."""
 
@@ -334,9 +349,12 @@ def app(hub: Hub) -> Starlette:
                              Mount("/static", StaticFiles(directory=STATIC))], lifespan=lifespan)
 
 
-def serve(hub: Hub, port: int, quiet: bool = False) -> None:
-    """Serve the page on 127.0.0.1:``port`` until interrupted (SIGINT, SIGTERM)."""
+def serve(hub: Hub, port: int, quiet: bool = False, exit_with: int | None = None) -> None:
+    """Serve the page on 127.0.0.1:``port`` until interrupted (SIGINT, SIGTERM), or until the
+    process ``exit_with`` (``hil run``'s launcher) is gone, however it ended."""
     import uvicorn
+    if exit_with is not None:
+        threading.Thread(target=_exit_with, args=(exit_with,), daemon=True).start()
     config = uvicorn.Config(app(hub), host="127.0.0.1", port=port, log_level="warning",
                             ws="websockets-sansio", lifespan="on")
     server = uvicorn.Server(config)

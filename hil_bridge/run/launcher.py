@@ -123,7 +123,8 @@ def start_view(run_dir: Path, port: int, env: dict[str, str], node_cpus: set[int
     atexit.register(shutil.rmtree, folder, ignore_errors=True)
     prefix = f"ipc://{folder}/tap"
     port = port or free_port()
-    cmd = [sys.executable, "-m", "hil_bridge.cli", "watch", prefix, "--port", str(port)]
+    cmd = [sys.executable, "-m", "hil_bridge.cli", "watch", prefix, "--port", str(port),
+           "--exit-with", str(os.getpid())]  # in a session of its own: it must not outlive the launcher
     with open(run_dir / "view.log", "wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, env=env)
