@@ -182,16 +182,29 @@ function showStatus() {
 }
 
 function showParams() {
+  // The controller's meta comes again and again: the table is built once per set of names, and
+  // after that only the values no one is editing are brought up to date.
   const body = $("params").querySelector("tbody");
-  body.innerHTML = "";
   const tun = (hil.meta.controller || {}).tunables || [];
+  const names = tun.map(t => t.name).join(",") + "|" + hil.mode;
+  if (body.dataset.names === names) {
+    for (const t of tun) {
+      const input = body.querySelector(`tr[data-name="${t.name}"] .pvalue`);
+      if (input && !input.dataset.edited && document.activeElement !== input) input.value = t.value;
+    }
+    return;
+  }
+  body.dataset.names = names;
+  body.innerHTML = "";
   const row = (name, value, limits, fixed, nameEditable) => {
     const tr = document.createElement("tr");
     if (fixed) tr.className = "fixed";
     tr.innerHTML = `<td>${nameEditable ? '<input class="pname" placeholder="name">' : name}</td>` +
       `<td><input class="pvalue" value="${value}"></td><td>${limits}</td><td><button>Set</button></td>`;
     tr.dataset.name = name;
+    tr.querySelector(".pvalue").oninput = ev => { ev.target.dataset.edited = "1"; };
     tr.querySelector("button").onclick = () => {
+      delete tr.querySelector(".pvalue").dataset.edited;
       const n = nameEditable ? tr.querySelector(".pname").value : name;
       const text = tr.querySelector(".pvalue").value.trim();
       const num = /^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$/.test(text) ? Number(text) : text;
