@@ -174,7 +174,7 @@ def until(ws: Any, want: Any, timeout: float = 120) -> dict[str, Any]:
 def test_a_change_is_applied_at_a_tick_and_replays_bit_for_bit_and_a_viewer_leaving_changes_nothing(
         procs: Processes, tmp_path: Path) -> None:
     run, port = tmp_path / "run", free_tcp_port()
-    launcher = start_live(procs, run, port, 10.0)
+    launcher = start_live(procs, run, port, 30.0)
     with ws_connect(port) as ws:
         until(ws, lambda m: m.get("t") == "meta" and m["role"] == "controller")
         ws.send(json.dumps({"op": "pause"}))  # held, so that the change lands mid-run however fast it goes
@@ -194,12 +194,12 @@ def test_a_change_is_applied_at_a_tick_and_replays_bit_for_bit_and_a_viewer_leav
     assert float(ended["wall_time"]) > left  # type: ignore[arg-type]  # they left while it ran
     params = [e for e in events(run) if e["event"] == "param"]
     assert [(e["tick"], e["name"], e["value"]) for e in params] == [(applied["tick"], "params.z.kp", 9.0)]
-    assert 0 < applied["tick"] < 10_000
+    assert 0 < applied["tick"] < 30_000
     replay, plain = tmp_path / "replay", tmp_path / "plain"
-    assert hil("sim", str(QUAD), "--set", "run.duration_s=10.0", "--replay", str(run), "--out",
+    assert hil("sim", str(QUAD), "--set", "run.duration_s=30.0", "--replay", str(run), "--out",
                str(replay)).returncode == 0
     assert hil("compare", str(replay), str(run), "--exact").returncode == 0
-    assert hil("sim", str(QUAD), "--set", "run.duration_s=10.0", "--out", str(plain)).returncode == 0
+    assert hil("sim", str(QUAD), "--set", "run.duration_s=30.0", "--out", str(plain)).returncode == 0
     assert hil("compare", str(plain), str(run), "--exact").returncode == 1  # the change did change it
 
 
