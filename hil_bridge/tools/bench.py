@@ -209,7 +209,7 @@ def viewed_run(overrides: list[str], mode: str = "lockstep") -> dict[str, object
 def live_rows(sim_s: float, rt_s: float, rounds: int) -> None:
     """The live view's cost: lockstep runs with and without a viewer, interleaved; and a 1 kHz
     real-time run each way."""
-    print(f"\n10. the live view: lockstep {sim_s:g} s runs with and without a viewer (the view's server and "
+    print(f"\n11. the live view: lockstep {sim_s:g} s runs with and without a viewer (the view's server and "
           f"a page reading it), interleaved, {rounds} of each")
     speed: dict[bool, list[float]] = {False: [], True: []}
     for _ in range(rounds):
