@@ -116,6 +116,24 @@ def ipc_endpoint() -> str:
     return f"ipc:///tmp/hil-test-{uuid.uuid4().hex[:12]}.sock"
 
 
+def connect_autopilot(port: int, timeout_s: float) -> Any:
+    """Connect to a MAVLink plant on loopback TCP ``port`` as PX4 does (the client, system 1),
+    retrying until the plant listens (within ``timeout_s``), and send PX4's one heartbeat; returns
+    pymavlink's connection."""
+    from pymavlink import mavutil
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=1, source_component=1,
+                                              dialect="common", retries=0)
+            break
+        except OSError:
+            assert time.monotonic() < deadline, "the plant never listened"
+            time.sleep(0.05)
+    conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+    return conn
+
+
 def free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -5,14 +5,12 @@ from __future__ import annotations
 
 import subprocess
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
 import pytest
-from pymavlink import mavutil
 
-from conftest import CONFIGS, Processes, events, free_tcp_port
+from conftest import CONFIGS, Processes, connect_autopilot, events, free_tcp_port
 from hil_bridge import config
 from hil_bridge.board.faults import FaultSchedule
 from hil_bridge.core.records import load_record
@@ -30,16 +28,7 @@ def autopilot(port: int, steps: int, seen: dict[str, list[Any]]) -> None:
     every step (so that a delayed command is told apart) and stays below the weight (so that the
     vehicle rests, and what its sensors read does not depend on when a command lands), and keep
     every HIL_SENSOR and HIL_GPS."""
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=1, source_component=1,
-                                              dialect="common", retries=0)
-            break
-        except OSError:
-            assert time.monotonic() < deadline, "the plant never listened"
-            time.sleep(0.05)
-    conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+    conn = connect_autopilot(port, 60)
     hover = MultirotorParams().hover_command()
     while len(seen["HIL_SENSOR"]) < steps:
         m = conn.recv_match(type=["HIL_SENSOR", "HIL_GPS"], blocking=True, timeout=20)

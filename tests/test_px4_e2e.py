@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from conftest import CONFIGS, Processes, events, hil, node_pid, record_rows, wait_for
+from conftest import CONFIGS, Processes, connect_autopilot, events, hil, node_pid, record_rows, wait_for
 from controller_node.quadrotor_pid import QuadrotorPidCascade
 from hil_bridge.core.airframes import GeoOrigin
 from hil_bridge.core.records import load_record
@@ -118,16 +118,7 @@ def px4_like_autopilot(port: int, steps: int, thrust: float) -> list[int]:
     """Behaves as PX4 does on this interface, written with pymavlink's mavutil alone: connects
     as the client, sends one heartbeat, answers each HIL_SENSOR with one HIL_ACTUATOR_CONTROLS of
     the same time_usec (armed, lockstep), and drops the connection after ``steps`` answers."""
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=1, source_component=1,
-                                              dialect="common", retries=0)
-            break
-        except OSError:
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
-    conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+    conn = connect_autopilot(port, 30)
     answered = []
     while len(answered) < steps:
         m = conn.recv_match(type="HIL_SENSOR", blocking=True, timeout=10)
