@@ -31,6 +31,7 @@ from hil_bridge.core.exits import Exit
 from hil_bridge.core.records import EventLog, load_record, read_events
 from hil_bridge.link.endpoints import parse_address
 from hil_bridge.run.ardupilot_gcs import FlightError, fly
+from hil_bridge.run.autopilot import bindable
 from hil_bridge.run.cores import StopFlag
 from hil_bridge.run.launcher import auto_endpoint, write_config
 
@@ -63,26 +64,15 @@ def find_build(directory: str | None, src: str) -> tuple[Path, Path]:
     return binary, defaults
 
 
-def _port_free(kind: int, port: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as probe:
-        if kind == socket.SOCK_STREAM:
-            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            probe.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def check_ports(cfg: Config, endpoint: str, instance: int) -> None:
     """The plant's UDP port and arducopter's TCP ports (SERIAL0..2: base, base + 2, base + 4)
     free, or a ConfigError naming the one in use."""
     port = parse_address(endpoint).port
-    if not _port_free(socket.SOCK_DGRAM, port):
+    if not bindable(socket.SOCK_DGRAM, port):
         raise ConfigError(cfg.source, "link.endpoint", f"expected a free UDP port; {endpoint} is in use")
     base = BASE_PORT + 10 * instance
     for p in (base, base + 2, base + 4):
-        if not _port_free(socket.SOCK_STREAM, p):
+        if not bindable(socket.SOCK_STREAM, p):
             raise ConfigError(cfg.source, "--instance", f"expected an instance whose ports are free; TCP {p} "
                               f"(arducopter -I {instance}) is in use")
 

@@ -147,7 +147,9 @@ class Px4Ports:
         return self.instance + 1  # rcS: param set MAV_SYS_ID $((px4_instance+1))
 
 
-def _bindable(kind: int, port: int, host: str) -> bool:
+def bindable(kind: int, port: int, host: str = "127.0.0.1") -> bool:
+    """Whether a socket of ``kind`` (SOCK_STREAM or SOCK_DGRAM) can bind ``host:port`` now: an
+    autopilot's port that another instance or program holds is found before anything starts."""
     with socket.socket(socket.AF_INET, kind) as probe:
         if kind == socket.SOCK_STREAM:
             probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -169,10 +171,10 @@ def instance_problem(instance: int) -> str | None:
                 fcntl.lockf(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # PX4 holds it (fcntl) while it runs
         except OSError:
             return f"a PX4 instance {instance} is running ({lock} is locked)"
-    if not _bindable(socket.SOCK_STREAM, ports.simulator_tcp, "127.0.0.1"):
+    if not bindable(socket.SOCK_STREAM, ports.simulator_tcp, "127.0.0.1"):
         return f"TCP port {ports.simulator_tcp} (PX4 instance {instance}'s simulator port) is in use"
     for port in (ports.gcs_udp, *ports.px4_udp):
-        if not _bindable(socket.SOCK_DGRAM, port, "0.0.0.0"):
+        if not bindable(socket.SOCK_DGRAM, port, "0.0.0.0"):
             return f"UDP port {port} (of PX4 instance {instance}) is in use"
     return None
 
