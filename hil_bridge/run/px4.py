@@ -60,6 +60,7 @@ from hil_bridge.run.cores import (
     Outcome,
     PlantCore,
     StopFlag,
+    node_recorder,
     start_node,
 )
 from hil_bridge.run.offline import CONTROLLER_BOARD, node_rngs
@@ -234,7 +235,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
     if px4 is None:
         raise EndpointError(f"plant.model {cfg.plant.model!r} cannot serve PX4 (it has no px4_sample); "
                             "use multirotor")
-    rec = Recorder(out_dir / "plant", core.columns, PLANT_TIMING, core.groups)
+    rec = node_recorder(cfg, out_dir / "plant", core.columns, PLANT_TIMING, core.groups)
     rate = cfg.run.control_rate_hz
     gps_every = max(1, round(rate / px4.px4_gps_rate_hz))
     state: dict[str, Any] = {"x": model.initial_state(), "tick": 0}
@@ -367,7 +368,7 @@ def run_controller(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outco
     if law is None or plant_px4 is None:  # (config.load refuses such a pair: this is a direct call)
         raise EndpointError(f"controller.law {cfg.controller.law!r} with plant.model {cfg.plant.model!r} "
                             "cannot play PX4's part (hil_bridge.core.protocols.Px4Law, Px4Plant)")
-    rec = Recorder(out_dir / "controller", core.columns, CONTROLLER_TIMING, core.groups)
+    rec = node_recorder(cfg, out_dir / "controller", core.columns, CONTROLLER_TIMING, core.groups)
     vehicle = plant_px4.px4_vehicle(cfg.plant.parts)
     rate = cfg.run.control_rate_hz
 
