@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup browser run test bench soak studies lint clean
+.PHONY: setup bytecode browser run test bench soak studies lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,11 +27,17 @@ browser:
 	@if [ ! -x /usr/bin/chromium ] && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	    apt-get update -q && apt-get install -y -q chromium; fi
 
-setup: $(STAMP) $(VENDOR)/uPlot.iife.min.js browser
+# Our packages' bytecode, written ahead (quick when it is up to date). An editable install has none,
+# and where PYTHONDONTWRITEBYTECODE is set no process writes it: every process a run starts then
+# compiles each of our modules from source, about 0.2 s of CPU per `hil run` of three processes.
+bytecode: $(STAMP)
+	$(BIN)/python -m compileall -q plant_node controller_node pairings hil_bridge
+
+setup: $(STAMP) bytecode $(VENDOR)/uPlot.iife.min.js browser
 
 ## run: the thesis's headline: SC-PSO against PID and SMC on the helix, ideal and over the
 ## emulated DS1104 bench, every run over two processes in lockstep (about a minute)
-run: $(STAMP)
+run: $(STAMP) bytecode
 	$(BIN)/hil table configs/quadrotor-pid.toml configs/quadrotor-smc.toml configs/quadrotor-sc-pso.toml \
 	    --with-bench configs/quadrotor-pid-ds1104.toml --hil
 
@@ -43,7 +49,7 @@ test: setup
 
 ## bench: loop rate against a bare ping-pong, real-time pacing, chains, swarm and tuning, plant cost,
 ## the filter against real time (about 3 minutes)
-bench: $(STAMP)
+bench: $(STAMP) bytecode
 	$(BIN)/hil bench
 
 ## soak: the quadrotor at 1 kHz in real time for an hour, each node's RSS, descriptors and misses
