@@ -301,6 +301,10 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
         raise ConfigError(src, "link.endpoint", f"expected auto, {problem}; got {link.endpoint!r}")
     if link.transport == "mavlink":
         _check_px4_pair(plant, controller, src)
+        if link.up.on_missing != "hold":  # the autopilot's side reads HIL_SENSOR, not our chains
+            raise ConfigError(src, "link.up.on_missing", "expected \"hold\" for transport = \"mavlink\": a "
+                              "step without a new frame sends HIL_SENSOR with no field updated, and the "
+                              f"autopilot keeps its last sensor values; got {link.up.on_missing!r}")
     if link.transport == "ardupilot":
         _check_ardupilot(run, plant, src)
     if link.busy_poll:

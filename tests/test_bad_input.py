@@ -76,6 +76,8 @@ LOAD_CASES: dict[str, Case] = {
                                             "tcp://HOST:PORT"),
     "mavlink_with_a_plant_that_cannot_serve_px4": _set(['plant.model="quadrotor"'], "plant.model",
                                                        "px4_sample", MAVLINK),
+    "mavlink_with_a_safe_up_link_it_cannot_apply": _set(['link.up.on_missing="safe"'], "link.up.on_missing",
+                                                        'expected "hold" for transport = "mavlink"', MAVLINK),
     "integer_too_large_for_a_float": _set([f"plant.params.mass_kg={HUGE}"], "plant.params.mass_kg",
                                           "a finite number"),
     "run_name_with_a_nul": _set(['run.name="a\\u0000b"'], "run.name", "NUL"),
