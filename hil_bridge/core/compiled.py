@@ -20,9 +20,13 @@ before.
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import inspect
 import math
 import sys
 from collections.abc import Callable, Iterator
+from pathlib import Path
+from types import CodeType, ModuleType
 from typing import Any, TypeVar, cast
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -111,7 +115,8 @@ def _numba() -> Any:
     """numba, imported at the first need, without the BLAS probe: the probe's answer only picks
     how a kernel calling ``np.convolve`` or ``np.correlate`` (none here) forms its inner products.
     Compiling a kernel that needs a BLAS (``@``, ``np.dot``, ``np.linalg``) still imports it
-    (numba's ``ensure_blas``), and so does anything that imports ``scipy.linalg`` later."""
+    (numba's ``ensure_blas``), and so does anything that imports ``scipy.linalg`` later.
+    Its cache then checks every file a kernel's code comes from (:func:`_watch_sources`)."""
     if "numba" in sys.modules:
         return sys.modules["numba"]
     probe = BLAS_PROBE not in sys.modules
@@ -123,7 +128,80 @@ def _numba() -> Any:
     finally:
         if probe:
             del sys.modules[BLAS_PROBE]
+    _watch_sources()
     return numba
+
+
+def kernel_sources(py_func: Callable[..., Any]) -> list[str]:
+    """The source files whose change must recompile the kernel ``py_func``: its own, and those of
+    the kernels it calls, by name or as an attribute of a module (``trajectories.helix``), or from
+    a closure, transitively, and of the modules holding kernels that it reads attributes from. A
+    constant imported by name from another module (``from m import G``) is not traced to ``m``:
+    keep such constants in the kernel's module, or in a module of kernels read as ``m.G``."""
+    files: dict[str, None] = {}
+    seen: set[int] = set()
+    todo = [py_func]
+    while todo:
+        f = todo.pop()
+        if id(f) in seen:
+            continue
+        seen.add(id(f))
+        with contextlib.suppress(TypeError):
+            files[inspect.getfile(f)] = None
+        names = _code_names(f.__code__)
+        found = [f.__globals__.get(n) for n in names]
+        found += [c.cell_contents for c in f.__closure__ or ()]
+        for value in list(found):
+            if isinstance(value, ModuleType):
+                if getattr(value, "__file__", None) and any(
+                        isinstance(v, _Kernel) for v in vars(value).values()):
+                    files[str(value.__file__)] = None
+                found += [getattr(value, n, None) for n in names]
+        todo += [k.py_func for k in found if isinstance(k, _Kernel)]
+    return sorted(files)  # the order found follows set iteration, which varies between processes
+
+
+def _code_names(code: CodeType) -> set[str]:
+    """Every global and attribute name ``code`` and the code objects nested in it use."""
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if isinstance(const, CodeType):
+            names |= _code_names(const)
+    return names
+
+
+def _watch_sources() -> None:
+    """numba's cache checks only the source file of the function it compiled, so a kernel calling
+    another module's kernel (the compiled lane calls the model's, the law's and the trajectory's)
+    kept its machine code after that module changed. Its locators here stamp a kernel's cache
+    with the hash of every file of :func:`kernel_sources`: a change to any of them recompiles it.
+    (numba's locator classes and their ``get_source_stamp`` are its own internals: numba is
+    pinned, and tests/test_compiled.py checks the behaviour.)"""
+    from numba.core import caching
+
+    class Watching:
+        deps: tuple[str, ...] = ()
+
+        def get_source_stamp(self) -> Any:
+            own = super().get_source_stamp()  # type: ignore[misc]
+            digest = hashlib.sha256()
+            for path in self.deps:
+                with contextlib.suppress(OSError):
+                    digest.update(path.encode() + b"\0" + Path(path).read_bytes())
+            return own, digest.hexdigest()
+
+        @classmethod
+        def from_function(cls, py_func: Callable[..., Any], py_file: str) -> Any:
+            self = super().from_function(py_func, py_file)  # type: ignore[misc]
+            if self is not None:
+                self.deps = tuple(p for p in kernel_sources(py_func) if p != py_file)
+            return self
+
+    plain = (caching.UserProvidedCacheLocator, caching.InTreeCacheLocator, caching.UserWideCacheLocator)
+    impl = caching.CacheImpl
+    watching: list[Any] = [type(f"Watching{c.__name__}", (Watching, c), {}) if c in plain else c
+                           for c in impl._locator_classes]
+    impl._locator_classes = watching
 
 
 def __getattr__(name: str) -> Any:
