@@ -474,12 +474,16 @@ def _check_security(link: LinkSection, src: str) -> None:
 
 
 def lookup(tree: Mapping[str, Any], key: str) -> Any:
-    """The value at dotted ``key`` of a plain config tree; KeyError if there is none."""
+    """The value at dotted ``key`` of a plain config tree (in an array of tables, a part is the
+    index of one, as in :func:`set_key`); KeyError if there is none."""
     node: Any = tree
     for part in key.split("."):
-        if not isinstance(node, Mapping) or part not in node:
+        if isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            node = node[int(part)]
+        elif isinstance(node, Mapping) and part in node:
+            node = node[part]
+        else:
             raise KeyError(key)
-        node = node[part]
     return node
 
 
@@ -641,12 +645,21 @@ def apply_overrides(raw: dict[str, Any], overrides: Iterable[str], src: str) -> 
 
 def set_key(raw: dict[str, Any], key: str, value: Any, src: str) -> None:
     """Set the dotted ``key`` of the plain config tree ``raw`` to ``value``, making the tables
-    on its way; a key on the way that is not a table is refused."""
+    on its way; a key on the way that is not a table is refused. In an array of tables a part is
+    the index of one (``faults.0.efficiency``: the first ``[[faults]]``)."""
     node: Any = raw
     parts = key.split(".")
     for i, part in enumerate(parts[:-1]):
-        node = node.setdefault(part, {})
-        if not isinstance(node, dict):
+        node = node.setdefault(part, {}) if isinstance(node, dict) else node[int(part)]
+        if isinstance(node, list) and all(isinstance(t, dict) for t in node):
+            index = parts[i + 1]
+            if not (index.isdigit() and int(index) < len(node)):
+                raise ConfigError(src, ".".join(parts[: i + 2]), f"--set {key}: expected the index of one "
+                                  f"of the {len(node)} [[{'.'.join(parts[: i + 1])}]] tables (0 to "
+                                  f"{len(node) - 1}), got {index!r}")
+            if i + 1 == len(parts) - 1:
+                raise ConfigError(src, key, f"--set {key}: expected a key of that table after the index")
+        elif not isinstance(node, dict):
             raise ConfigError(src, ".".join(parts[: i + 1]), f"--set {key}: this key is not a table")
     node[parts[-1]] = value
 

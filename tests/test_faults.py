@@ -194,3 +194,41 @@ def test_a_fault_the_plant_cannot_have_is_refused(tmp_path: Path, fault: str, ex
     link = tmp_path / "sapf-link.toml"
     link.write_text((CONFIGS / "sapf-sc.toml").read_text() + f'\n[[faults]]\nkind = "link"\n{window}')
     assert hil("check", str(link)).returncode == 0
+
+
+def test_a_faults_key_is_set_by_its_index_and_a_margin_searches_it(tmp_path: Path) -> None:
+    """``--set faults.0.efficiency=...`` sets the first fault's key, as the file would; so a study
+    can search a fault's severity: the smallest thrust of motor 2 (from 5 s to 12 s of the helix)
+    at which the PID cascade keeps x within 0.5 m lies between no thrust (it falls) and the 60 %
+    the config flies (x within 0.5 m: the README's flight)."""
+    motor_fault = CONFIGS / "quadrotor-pid-motor-fault.toml"
+    by_file, by_set = tmp_path / "file", tmp_path / "set"
+    assert hil("sim", str(faulty(tmp_path, FAULTS.replace("efficiency = 0.6", "efficiency = 0.3"))),
+               "--out", str(by_file), *SHORT).returncode == 0
+    assert hil("sim", str(faulty(tmp_path, name="b.toml")), "--set", "faults.0.efficiency=0.3",
+               "--out", str(by_set), *SHORT).returncode == 0
+    assert hil("compare", str(by_file), str(by_set), "--exact").returncode == 0
+
+    out = tmp_path / "margin"
+    r = hil("margin", str(motor_fault), "--key", "faults.0.efficiency", "--range", "0:0.6", "--tol", "0.05",
+            "--criterion", "metrics.x.max_abs_error<=0.5", "--out", str(out))
+    assert r.returncode == 0, r.stdout + r.stderr
+    (search,) = json.loads((out / "margin.json").read_text())["searches"]
+    found = search["result"]["low"]  # the smallest tolerated: less thrust is worse
+    assert 0.0 < found["margin"] < 0.6 and found["within_range"], found
+    lo, hi = found["bracket"]
+    assert hi - lo <= 0.05 and lo <= found["margin"] <= hi, found
+
+
+@pytest.mark.parametrize("override, key, expected", [
+    ("faults.6.efficiency=0.5", "faults.6", "expected the index of one of the 6 [[faults]] tables (0 to 5)"),
+    ("faults.motor.efficiency=0.5", "faults.motor", "expected the index of one of the 6 [[faults]] tables"),
+    ("faults.0=0.5", "faults.0", "expected a key of that table after the index"),
+    ("faults.0.efficiency=1.5", "faults[0].efficiency", "expected a value <= 1.0"),
+])
+def test_a_faults_key_set_wrongly_is_refused_naming_it(tmp_path: Path, override: str, key: str,
+                                                      expected: str) -> None:
+    path = faulty(tmp_path)
+    r = hil("check", str(path), "--set", override)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert f"{path}: {key}: " in r.stderr and expected in r.stderr, r.stderr
