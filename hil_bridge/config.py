@@ -21,6 +21,7 @@ from typing import Any
 from hil_bridge.board.chains import BoardProfile, CommandSpec, MeasureSpec, load_profile
 from hil_bridge.board.converters import CONVERTER_BITS, ConverterSpec, PwmSpec
 from hil_bridge.board.faults import (
+    ARDUPILOT_SENSORS,
     HIL_SENSORS,
     Fault,
     GpsJump,
@@ -398,6 +399,8 @@ def _check_faults(faults: tuple[Fault, ...], plant_cls: type[PlantModel], transp
                               f"{plant_cls.__name__} does not")
     if transport == "mavlink":
         check_sizes(faults, {k: len(v) for k, v in HIL_SENSORS.items()}, src, "over MAVLink (HIL_SENSOR)")
+    elif transport == "ardupilot":
+        _check_ardupilot_faults(faults, src)
     elif sensors is not None:
         check_sizes(faults, {k: len(v) for k, v in sensors.sensor_signals.items()}, src,
                     f"of {plant_cls.__name__}")
@@ -450,6 +453,45 @@ def _check_ardupilot(run: RunSection, plant: PlantSection, src: str) -> None:
         raise ConfigError(src, "run.mode", "expected \"lockstep\" for transport = \"ardupilot\": the plant "
                           "steps once per ArduPilot frame and ArduPilot paces itself (--speedup), "
                           f"got {run.mode!r}")
+
+
+AP_REFUSED = {
+    "mag": "ArduPilot computes its compass from the attitude and position it is sent (set its own "
+           "SIM_MAG1_FAIL, SIM_MAG1_OFS_X.. or SIM_MAG_ERROR for a compass fault)",
+    "baro": "ArduPilot computes its barometer from the height it is sent, which its GPS and physics "
+            "read too (set its own SIM_BARO_DISABLE, SIM_BARO_GLITCH or SIM_BARO_RND)",
+}
+"""Why a fault on a sensor ArduPilot derives from the JSON state cannot be carried by it."""
+
+
+def _check_ardupilot_faults(faults: tuple[Fault, ...], src: str) -> None:
+    """What ArduPilot's JSON state can carry (:data:`~hil_bridge.board.faults.ARDUPILOT_SENSORS`):
+    the IMU stuck, biased or noisier; the GPS as the horizontal position, jumped or noisier.
+    The rest would be silently nothing, or a different fault, so it is refused."""
+    ap = "with transport = \"ardupilot\""
+    for i, f in enumerate(faults):
+        key = f"faults[{i}]"
+        if isinstance(f.spec, SensorFault):
+            sensor, mode = f.spec.sensor, f.spec.mode
+            if sensor in AP_REFUSED:
+                raise ConfigError(src, f"{key}.sensor", f"expected imu or gps {ap}, got {sensor!r}: "
+                                  f"{AP_REFUSED[sensor]}")
+            if sensor == "imu" and mode == "dropout":
+                raise ConfigError(src, f"{key}.mode", f"expected stuck, bias or noise for the IMU {ap}: "
+                                  "every JSON state must carry gyro and accel_body, so a missing sample "
+                                  "cannot be sent (mode = \"stuck\" holds its reading; ArduPilot's "
+                                  "SIM_ACC_FAIL_MSK and SIM_GYR_FAIL_MSK stop its IMU)")
+            if sensor == "gps" and mode != "noise":
+                raise ConfigError(src, f"{key}.mode", f"expected noise for the GPS {ap}, got {mode!r}: "
+                                  "ArduPilot's GPS reads the position it is sent, and so does its barometer; "
+                                  "only that position's horizontal noise or jump (kind = \"gps_jump\") is "
+                                  "the GPS's alone (SIM_GPS_DISABLE, SIM_GPS_GLITCH_X.. are ArduPilot's own)")
+        if isinstance(f.spec, GpsJump) and f.spec.offset_ned_m[2] != 0:
+            raise ConfigError(src, f"{key}.offset_ned_m", f"expected a down offset of 0 {ap}, got "
+                              f"{f.spec.offset_ned_m[2]:g} m: ArduPilot's barometer reads the height it is "
+                              "sent, so a vertical jump would move the baro too")
+    check_sizes(faults, {k: len(v) for k, v in ARDUPILOT_SENSORS.items()}, src,
+                "in ArduPilot's JSON state")
 
 
 def _check_security(link: LinkSection, src: str) -> None:

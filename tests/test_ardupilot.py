@@ -11,7 +11,9 @@ import socket
 import struct
 import subprocess
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -276,3 +278,206 @@ def test_an_arducopter_that_never_connects_is_stopped_and_reported(tmp_path: Pat
         os.kill(int(started["ardupilot_pid"]), 0)  # type: ignore[call-overload]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["exit"]["code"] == 3
+
+
+# The bench on ArduPilot's path: faults and the link's impairments on the JSON state, by tick.
+# The state answering frame k is tick k + 1's, stamped (k + 1) / 1200 s.
+FRAMES = 24
+SENSOR_AND_MOTOR_FAULTS = """
+[[faults]]
+kind = "sensor"
+sensor = "imu"
+mode = "bias"
+bias = [0.5, -0.5, 1.0, 0.01, 0.02, -0.03]
+start_tick = 3
+end_tick = 6
+
+[[faults]]
+kind = "gps_jump"
+offset_ned_m = [3.0, -2.0, 0.0]
+start_tick = 5
+end_tick = 9
+
+[[faults]]
+kind = "sensor"
+sensor = "imu"
+mode = "stuck"
+start_tick = 8
+end_tick = 11
+
+[[faults]]
+kind = "sensor"
+sensor = "imu"
+mode = "noise"
+noise_std = [0.2]
+start_tick = 12
+end_tick = 14
+
+[[faults]]
+kind = "sensor"
+sensor = "gps"
+mode = "noise"
+noise_std = [0.5, 0.0]
+start_tick = 15
+end_tick = 17
+
+[[faults]]
+kind = "motor"
+motor = 1
+efficiency = 0.0
+start_tick = 19
+end_tick = 22
+"""
+LINK = """
+[link.up]
+delay_s = 0.0025                    # 3 ticks of 1/1200 s
+
+[[faults]]
+kind = "link"
+direction = "up"
+start_tick = 10
+end_tick = 13
+
+[[faults]]
+kind = "link"
+direction = "down"
+start_tick = 16
+end_tick = 24
+"""
+
+
+def ap_config(tmp_path: Path, text: str, name: str = "ap.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(AP.read_text() + text)
+    return path
+
+
+def cut_at_16(frame: int) -> int:
+    """Climb power, cut to idle from frame 16 (so that a lost command shows)."""
+    return 1700 if frame < 16 else 1100
+
+
+AIRBORNE = ("plant.initial.position_m=[0.0, 0.0, 10.0]", "plant.initial.rotors_at_hover=true")
+"""At 10 m, hovering: the rotors' speeds, and so the IMU, change from the first frame."""
+
+
+def fly_frames(procs: Processes, run: Path, cfg: Path = AP,
+               pwm_of: Callable[[int], int] = lambda n: 1700) -> dict[int, bytes]:
+    """The plant's answer to each of FRAMES frames from a fake ArduPilot (PWM ``pwm_of(frame)`` on
+    servos 1-4), by the tick it is stamped."""
+    port = free_udp_port()
+    sets = [a for s in (f"run.duration_s={FRAMES / RATE!r}", *AIRBORNE) for a in ("--set", s)]
+    p = procs.start("plant", str(cfg), "--endpoint", f"udpin:127.0.0.1:{port}", "--out", str(run), *sets)
+    wait_for(lambda: any(e["event"] == "started" for e in events(run)) or p.poll() is not None, 60,
+             "the plant to bind its port")
+    ap = FakeArduPilot(port)
+    try:
+        lines = {}
+        for n in range(FRAMES):
+            line, state = ap.frame(servo(n, pwm_of(n)))
+            lines[round(float(state["timestamp"]) * RATE)] = line  # type: ignore[arg-type]
+        assert p.wait(timeout=30) == 0, p.communicate()[1]
+    finally:
+        ap.close()
+    assert sorted(lines) == list(range(1, FRAMES + 1))
+    return lines
+
+
+def fields(line: bytes) -> dict[str, Any]:
+    body: dict[str, Any] = json.loads(line)
+    return {"accel": body["imu"]["accel_body"], "gyro": body["imu"]["gyro"], "position": body["position"],
+            "velocity": body["velocity"], "quaternion": body["quaternion"]}
+
+
+def test_faults_change_the_state_ardupilot_gets_at_their_ticks_and_replay_with_the_seed(
+        tmp_path: Path, procs: Processes) -> None:
+    """IMU bias, stuck and noise, a GPS jump and GPS noise change the IMU and position fields of
+    exactly their ticks' states and nothing else; a motor fault changes the vehicle from the state
+    after its first tick; each start and end is in the events; the same seed gives the same bytes."""
+    base = fly_frames(procs, tmp_path / "base")
+    cfg = ap_config(tmp_path, SENSOR_AND_MOTOR_FAULTS)
+    faulty = fly_frames(procs, tmp_path / "faulty", cfg)
+    again = fly_frames(procs, tmp_path / "again", cfg)
+    assert again == faulty
+    b, f = ({t: fields(v) for t, v in d.items()} for d in (base, faulty))
+    for t in (1, 2, 11, 17, 18, 19):  # no fault on what is sent, the motor not failed yet
+        assert faulty[t] == base[t], t
+    for t in range(1, 20):  # sensor faults never touch the vehicle
+        assert (f[t]["velocity"], f[t]["quaternion"]) == (b[t]["velocity"], b[t]["quaternion"]), t
+    for t in (3, 4, 5):
+        assert f[t]["accel"] == pytest.approx(np.add(b[t]["accel"], [0.5, -0.5, 1.0]).tolist(), abs=1e-12)
+        assert f[t]["gyro"] == pytest.approx(np.add(b[t]["gyro"], [0.01, 0.02, -0.03]).tolist(), abs=1e-12)
+    for t in range(5, 9):
+        assert f[t]["position"] == pytest.approx(np.add(b[t]["position"], [3.0, -2.0, 0.0]).tolist(),
+                                                 abs=1e-12)
+    for t in (3, 4, 9, 10, 12, 13):
+        assert f[t]["position"] == b[t]["position"], t
+    assert b[8]["accel"] != b[9]["accel"] != b[10]["accel"]  # the rotors spin up: the IMU changes
+    for t in (8, 9, 10):  # stuck at tick 8's reading
+        assert (f[t]["accel"], f[t]["gyro"]) == (b[8]["accel"], b[8]["gyro"]), t
+    for t in (12, 13):
+        assert all(x != y for x, y in zip(f[t]["accel"] + f[t]["gyro"], b[t]["accel"] + b[t]["gyro"])), t
+    for t in (15, 16):  # GPS noise on north only (noise_std 0 east), the IMU untouched
+        assert f[t]["position"][0] != b[t]["position"][0], t
+        assert f[t]["position"][1:] == b[t]["position"][1:] and f[t]["accel"] == b[t]["accel"], t
+    assert f[20]["gyro"] != b[20]["gyro"] and f[20]["accel"] != b[20]["accel"]  # motor 1 off in step 19
+    changes = [(e["event"], e["fault"], e["tick"]) for e in events(tmp_path / "faulty")
+               if str(e["event"]).startswith("fault_")]
+    assert changes == [("fault_start", 0, 3), ("fault_start", 1, 5), ("fault_end", 0, 6),
+                       ("fault_start", 2, 8), ("fault_end", 1, 9), ("fault_end", 2, 11),
+                       ("fault_start", 3, 12), ("fault_end", 3, 14), ("fault_start", 4, 15),
+                       ("fault_end", 4, 17), ("fault_start", 5, 19), ("fault_end", 5, 22)]
+
+
+def test_the_up_link_delays_and_loses_the_state_and_the_down_link_the_servo_commands(
+        tmp_path: Path, procs: Processes) -> None:
+    """link.up.delay_s of 3 ticks: the state stamped t is the vehicle of t - 3 (before that the
+    state at rest); an up outage over ticks 10-12 holds tick 9's vehicle until tick 16; a down
+    outage from tick 16 loses the cut to idle, so the motors hold their climb power."""
+    base = fly_frames(procs, tmp_path / "base", AP, cut_at_16)
+    cfg = ap_config(tmp_path, LINK)
+    late = fly_frames(procs, tmp_path / "late", cfg, cut_at_16)
+    assert fly_frames(procs, tmp_path / "again", cfg, cut_at_16) == late
+    b, f = ({t: fields(v) for t, v in d.items()} for d in (base, late))
+    rest = f[1]
+    assert rest["position"] == [0.0, 0.0, -10.0] and rest["accel"] == pytest.approx([0.0, 0.0, -GRAVITY_M_S2])
+    assert f[2] == f[3] == rest != b[1]
+    for t in range(4, 13):
+        assert f[t] == b[t - 3], t
+    for t in (13, 14, 15):  # what was sent at ticks 10-12 was lost: tick 9's state held
+        assert f[t] == b[9], t
+    for t in (16, 17, 18, 19):
+        assert f[t] == b[t - 3], t
+    assert f[20] != b[17]  # step 16 under the last command that arrived (1700), not the idle cut
+    rec = load_record(tmp_path / "late" / "plant")
+    assert list(rec["m1"][16:]) == [rec["m1"][15]] * 8
+    assert rec["m1"][15] == pytest.approx(ArduPilotSpec().speed_command(1700))
+    chains = outcome(tmp_path / "late")["chains"]
+    assert chains["up_missing"] == 3 + 3  # the first three ticks, then the outage's three
+
+
+@pytest.mark.parametrize("fault, key, expected", [
+    ('kind = "sensor"\nsensor = "mag"\nmode = "stuck"', "faults[0].sensor",
+     "ArduPilot computes its compass from the attitude and position it is sent"),
+    ('kind = "sensor"\nsensor = "baro"\nmode = "bias"\nbias = [1.0]', "faults[0].sensor",
+     "ArduPilot computes its barometer from the height it is sent"),
+    ('kind = "sensor"\nsensor = "gps"\nmode = "dropout"', "faults[0].mode",
+     "expected noise for the GPS with transport = \"ardupilot\", got 'dropout'"),
+    ('kind = "sensor"\nsensor = "gps"\nmode = "stuck"', "faults[0].mode", "expected noise for the GPS"),
+    ('kind = "sensor"\nsensor = "imu"\nmode = "dropout"', "faults[0].mode",
+     "every JSON state must carry gyro and accel_body"),
+    ('kind = "gps_jump"\noffset_ned_m = [0.0, 0.0, 2.0]', "faults[0].offset_ned_m",
+     "a vertical jump would move the baro too"),
+    ('kind = "sensor"\nsensor = "imu"\nmode = "bias"\nbias = [1.0, 2.0]', "faults[0].bias",
+     "expected 1 value or 6 (one per signal of the imu in ArduPilot's JSON state)"),
+    ('kind = "sensor"\nsensor = "gps"\nmode = "noise"\nnoise_std = [1.0, 1.0, 1.0]', "faults[0].noise_std",
+     "expected 1 value or 2"),
+])
+def test_a_fault_the_json_state_cannot_carry_is_refused(tmp_path: Path, fault: str, key: str,
+                                                       expected: str) -> None:
+    from conftest import hil
+    path = ap_config(tmp_path, f"\n[[faults]]\n{fault}\nstart_tick = 1\nend_tick = 2\n")
+    r = hil("check", str(path))
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert f"{path}: {key}: " in r.stderr and expected in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr

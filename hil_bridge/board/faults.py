@@ -18,7 +18,8 @@ Everything is decided by tick, and the noise draws from a generator of the run's
 (:func:`fault_rng`), so a lockstep run with faults is as reproducible as one without. Which
 signals a sensor is made of is the path's business: on our links the plant names them
 (:class:`~hil_bridge.core.protocols.SensorFaults`); over MAVLink they are HIL_SENSOR's groups
-(:data:`HIL_SENSORS`). This module holds the logic; the cores and the MAVLink loop call it.
+(:data:`HIL_SENSORS`); to ArduPilot, the fields of its JSON state (:data:`ARDUPILOT_SENSORS`).
+This module holds the logic; the cores and the MAVLink and ArduPilot loops call it.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from hil_bridge.core.errors import ConfigError
-from hil_bridge.core.protocols import Px4Sample
+from hil_bridge.core.protocols import ArduPilotState, Px4Sample
 from hil_bridge.core.tables import build, plain
 
 SENSORS = ("imu", "mag", "baro", "gps")
@@ -314,6 +315,35 @@ class Px4Faults:
                              "sensor": {**sensor, "accel_frd": tuple(out[0:3]), "gyro_frd": tuple(out[3:6]),
                                         "mag_frd_gauss": tuple(out[6:9]), "abs_pressure_hpa": out[9]}}
         return sample, dropped
+
+
+ARDUPILOT_SENSORS: Mapping[str, tuple[str, ...]] = {
+    "imu": ("accel_x", "accel_y", "accel_z", "gyro_x", "gyro_y", "gyro_z"),
+    "gps": ("north", "east"),
+}
+"""The signals of each sensor ArduPilot's JSON state carries: the IMU's ``accel_body`` (m/s^2)
+and ``gyro`` (rad/s), body FRD; the GPS as the horizontal ``position`` (m north, east), which
+ArduPilot's SITL GPS reads. Its magnetometer and barometer it computes itself from the state
+(the attitude, the position's height), and every state must carry the IMU: what else a fault
+would need is refused by the config check (:func:`hil_bridge.config._check_ardupilot_faults`)."""
+_AP_GROUPS = {"imu": [0, 1, 2, 3, 4, 5], "gps": [6, 7]}
+
+
+class ArduPilotFaults:
+    """Sensor faults and GPS jumps on the state a plant sends ArduPilot (an
+    :class:`ArduPilotState`): the IMU's fields, and the GPS as the position north and east
+    (:data:`ARDUPILOT_SENSORS`). A jump's down offset is applied too, though the config check
+    refuses one (ArduPilot's barometer reads the same height)."""
+
+    def __init__(self, schedule: FaultSchedule, seed: int) -> None:
+        self.signals = SignalFaults(schedule, _AP_GROUPS, [(6, 1.0), (7, 1.0), (8, 1.0)], fault_rng(seed))
+
+    def __call__(self, tick: int, s: ArduPilotState) -> ArduPilotState:
+        """The state with the faults in force at ``tick`` applied (no sensor drops out here)."""
+        n, e, d = s["position"]
+        out, _ = self.signals(tick, [*s["accel_body"], *s["gyro"], n, e, d])
+        return {**s, "accel_body": (out[0], out[1], out[2]), "gyro": (out[3], out[4], out[5]),
+                "position": (out[6], out[7], out[8])}
 
 
 def ned_offset_deg(lat_deg: float, north_m: float, east_m: float) -> tuple[float, float]:

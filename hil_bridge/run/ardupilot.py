@@ -11,6 +11,13 @@ sender is the peer: packets from any other address (``foreign``), and malformed 
 (``bad_length``, ``bad_magic``), are counted and dropped. ArduPilot follows the timestamps we
 send (its time sync), so its frame rate (``SIM_RATE_HZ``) need not be ours: a difference is noted
 in the events.
+
+The bench acts on this path as on the others, in virtual time (by tick, seeded by ``run.seed``):
+``[[faults]]`` of kind ``motor`` (:meth:`PlantCore.begin` each frame), the IMU's and the GPS's
+faults on the state sent (:class:`~hil_bridge.board.faults.ArduPilotFaults`), ``link.down`` and
+``down`` outages on the servo commands through the plant's command chain, and ``link.up`` and
+``up`` outages on the state (:class:`StateLink`). The state answering frame k is that of tick
+k + 1, stamped (k + 1) / control_rate_hz, and each fault acts on the states of its ticks.
 """
 
 from __future__ import annotations
@@ -19,13 +26,17 @@ import errno
 import socket
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from hil_bridge.board.chains import Inbox
+from hil_bridge.board.faults import ArduPilotFaults, FaultSchedule
+from hil_bridge.board.impair import Impairment
 from hil_bridge.config import Config
 from hil_bridge.core.constants import NS_PER_S
 from hil_bridge.core.exits import Exit
-from hil_bridge.core.protocols import ArduPilotPlant, hook
+from hil_bridge.core.protocols import ArduPilotPlant, ArduPilotState, hook
 from hil_bridge.link.ardupilot_json import FrameCounter, encode_state, parse_servo
 from hil_bridge.link.base import WAIT_SLICE_S, EndpointError, Interrupted, PeerLost
 from hil_bridge.link.endpoints import parse_address
@@ -37,6 +48,7 @@ from hil_bridge.run.cores import (
     node_recorder,
     start_node,
 )
+from hil_bridge.run.offline import CONTROLLER_BOARD, node_rngs
 
 DEFAULT_PORT = 9002
 """ArduPilot's JSON port for instance 0 (9002 + 10 N for ``-I N``, or ``--sim-port-out``)."""
@@ -58,6 +70,44 @@ def bind_udp(endpoint: str) -> socket.socket:
     return sock
 
 
+class StateLink:
+    """The plant -> ArduPilot direction: each tick's state through ``link.up``
+    (:class:`hil_bridge.board.impair.Impairment`, in virtual time, from the generator the up link
+    draws from on our links) and the ``up`` link outages. ArduPilot is answered every frame (it
+    waits for nothing else), with the newest state to have arrived (in arrival order) at the
+    frame's own timestamp: a delay of n ticks shows it the vehicle n ticks late, and a tick at
+    which none arrives (lost, late, an outage) repeats the last one, or, before the first, the
+    state at rest it started from."""
+
+    def __init__(self, cfg: Config, faults: FaultSchedule, initial: Callable[[], ArduPilotState]) -> None:
+        self.substeps, self.faults = cfg.substeps, faults
+        rng = node_rngs(cfg.run.seed)[CONTROLLER_BOARD]
+        self.inbox: Inbox[ArduPilotState] = Inbox(Impairment(cfg.link.up, cfg.plant.rate_hz, rng))
+        self.ideal = cfg.link.up.ideal and not faults.links
+        # (made only where it may be sent: the plant's IMU noise draws from its generator)
+        self.held = initial() if not self.ideal else None
+        self.missing = self.superseded = 0
+
+    def __call__(self, tick: int, state: ArduPilotState) -> ArduPilotState:
+        """The state ArduPilot gets for ``tick``."""
+        if self.ideal:
+            return state
+        if not (self.faults.links and self.faults.link_out(tick, "up")):
+            self.inbox.push(tick * self.substeps, state)
+        released = [s for _, s in self.inbox.release(tick * self.substeps)]
+        if not released:
+            self.missing += 1
+            assert self.held is not None
+            return self.held
+        self.superseded += len(released) - 1
+        self.held = newest = released[-1]
+        return newest
+
+    def stats(self) -> dict[str, Any]:
+        return {"up": self.inbox.impairment.stats(), "up_missing": self.missing,
+                "up_superseded": self.superseded}
+
+
 def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
     """Serve ArduPilot's JSON backend with the configured plant (an
     :class:`~hil_bridge.core.protocols.ArduPilotPlant`) for ``run.ticks`` frames."""
@@ -71,6 +121,8 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
     rate = cfg.run.control_rate_hz
     state: dict[str, Any] = {"x": model.initial_state(), "tick": 0}
     counters: Counter[str] = Counter()
+    up = StateLink(cfg, core.faults, lambda: ap.ardupilot_state(state["x"], model.safe_input()))
+    ap_faults = ArduPilotFaults(core.faults, cfg.run.seed) if core.faults.sensing else None
     events, out, stop = start_node("plant", cfg, out_dir, cpu)
     if out.code == int(Exit.CONFIG):
         rec.close()
@@ -127,21 +179,27 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 if pkt.frame_rate_hz != frame_rate:
                     frame_rate = pkt.frame_rate_hz
                     events.emit("frame_rate", tick=k, ardupilot_hz=frame_rate, plant_hz=rate)
+                for e in core.begin(k):
+                    events.emit(**e)
                 u = ap.from_ardupilot(pkt.pwm_us)
-                core.inbound(k, u)
+                core.inbound(k, u)  # (the down link's impairments, outages and chain, as on our links)
                 timeline = core.timeline(k)
                 rtt = arrived - sent if k > 0 else -1  # ArduPilot's turn: our answer to its next frame
                 rec.write(core.row(k, x, timeline[0][1], 0, rtt, 0))
                 x = core.advance(x, timeline, k)
                 k += 1
                 state["x"], state["tick"] = x, k
-                reply = encode_state(k / rate, ap.ardupilot_state(x, timeline[-1][1]))
+                sent_state = ap.ardupilot_state(x, timeline[-1][1])
+                if ap_faults is not None:
+                    sent_state = ap_faults(k, sent_state)
+                reply = encode_state(k / rate, up(k, sent_state))
                 sock.sendto(reply, peer)
                 sent = time.monotonic_ns()
                 out.ticks = k
         finally:
             out.wall_s = time.perf_counter() - t0
             out.frames = dict(counters)
+            out.extra["chains"] = {**core.chain_stats(), **up.stats()}
 
     def safe_state(reason: str) -> None:
         safe = model.safe_input()
