@@ -47,7 +47,14 @@ from hil_bridge.core.coordinates import (
 from hil_bridge.core.protocols import ArduPilotState, ConfigTypes, Parts, Px4Sample
 from hil_bridge.core.signals import SignalTable
 from plant_node.integrators import INTEGRATORS, Derivatives
-from plant_node.px4_sensors import Home, Px4Sensors, SensorNoise, gps_fields, specific_force_frd
+from plant_node.px4_sensors import (
+    Home,
+    Px4Sensors,
+    SensorNoise,
+    gps_fields,
+    specific_force_frd,
+    specific_force_in,
+)
 from plant_node.quadrotor import SENSOR_SIGNALS, QuadrotorInitial, QuadrotorPlant, euler_coefficients
 
 POS = {"min_exclusive": 0.0}
@@ -312,25 +319,36 @@ class MultirotorPlant:
         return u
 
     def px4_sample(self, x: Sequence[float], u: Sequence[float]) -> Px4Sample:
-        """HIL_SENSOR, HIL_GPS and ground-truth quantities for state ``x`` under input ``u``."""
+        """HIL_SENSOR, HIL_GPS and ground-truth quantities for state ``x`` under input ``u``.
+
+        Each rotation and rate is computed once and shared by the sensors and the ground truth;
+        the noise is one draw of 13 standard normals a step (GPS 3, then the sensors' 10), the
+        same numbers, in the same order, as one draw at a time."""
         if self._sensors is None:
             self._sensors = Px4Sensors(self.px4.home, self.px4.noise, 1.0 / self.dt_s, self._rng)
         accel_enu = derivatives_kernel(np.asarray(x, float), np.asarray(self.rotor_commands(u), float),
                                        self._c)[6:9].tolist()
         if self.params.ground_contact and x[2] <= 0.0 and accel_enu[2] < 0.0:
             accel_enu = [0.0, 0.0, 0.0]  # resting on the ground
-        r_ned_frd = ENU_TO_NED @ rotation_zyx(x[3], x[4], x[5]) @ FLU_TO_FRD
-        sf = specific_force_frd(accel_enu, x[3], x[4], x[5])
-        n = self.px4.noise
-        noisy = [x[0] + n.gps_horizontal_m * float(self._rng.standard_normal()),
-                 x[1] + n.gps_horizontal_m * float(self._rng.standard_normal()),
-                 x[2] + n.gps_vertical_m * float(self._rng.standard_normal())]
+        phi, theta, psi = x[3], x[4], x[5]
+        r = rotation_zyx(phi, theta, psi)
+        r_ned_frd = ENU_TO_NED @ r @ FLU_TO_FRD
+        sf = specific_force_in(accel_enu, r)
+        rates = flu_to_frd(body_rates(phi, theta, x[9], x[10], x[11]))
+        normal = self._rng.standard_normal(3 + Px4Sensors.NOISE_DRAWS).tolist()
+        n, home, vel = self.px4.noise, self.px4.home, x[6:9]
+        truth = gps_fields(home, x[0:3], vel)
+        if n.gps_horizontal_m or n.gps_vertical_m:
+            h, v = n.gps_horizontal_m, n.gps_vertical_m
+            gps = gps_fields(home, [x[0] + h * normal[0], x[1] + h * normal[1], x[2] + v * normal[2]], vel)
+        else:  # x + 0 * noise is x: the same integers (the draws are still made, for the sensors')
+            gps = dict(truth)
         return {
-            "sensor": self._sensors.sample(x, accel_enu),
-            "gps": gps_fields(self.px4.home, noisy, x[6:9]),
-            "truth": gps_fields(self.px4.home, x[0:3], x[6:9]),
+            "sensor": self._sensors.sample_of(sf, rates, r_ned_frd, x[2], normal[3:]),
+            "gps": gps,
+            "truth": truth,
             "quaternion": quaternion_wxyz(r_ned_frd),
-            "rates_frd": flu_to_frd(body_rates(x[3], x[4], x[9], x[10], x[11])),
+            "rates_frd": rates,
             "accel_frd_mg": tuple(round(a / GRAVITY_M_S2 * 1000) for a in sf),
         }
 

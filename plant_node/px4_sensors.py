@@ -81,9 +81,14 @@ def temperature_c(alt_msl_m: float) -> float:
 
 def specific_force_frd(accel_enu: Sequence[float], phi: float, theta: float, psi: float) -> tuple[float, ...]:
     """What an accelerometer reads: (a - g) rotated into the body, FRD; g = (0, 0, -9.81) ENU."""
-    f_enu = np.array([accel_enu[0], accel_enu[1], accel_enu[2] + GRAVITY_M_S2])
-    f_flu = rotation_zyx(phi, theta, psi).T @ f_enu
-    return flu_to_frd(tuple(float(v) for v in f_flu))
+    return specific_force_in(accel_enu, rotation_zyx(phi, theta, psi))
+
+
+def specific_force_in(accel_enu: Sequence[float], r_enu_flu: np.ndarray) -> tuple[float, ...]:
+    """:func:`specific_force_frd` for an attitude given as its rotation (body FLU to ENU), so that a
+    caller that has it already does not build it again."""
+    f_flu = r_enu_flu.T @ np.array([accel_enu[0], accel_enu[1], accel_enu[2] + GRAVITY_M_S2])
+    return flu_to_frd(f_flu.tolist())
 
 
 def gps_fields(home: Home, pos_enu: Sequence[float], vel_enu: Sequence[float], eph_m: float = 0.5,
@@ -104,23 +109,35 @@ def gps_fields(home: Home, pos_enu: Sequence[float], vel_enu: Sequence[float], e
 class Px4Sensors:
     """Samples every sensor for one quadrotor state (ENU/FLU model, Euler-rate state layout)."""
 
+    NOISE_DRAWS = 10
+    """Standard normal draws per sample, in this order: accelerometer (3), gyroscope (3),
+    magnetometer (3), barometer (1)."""
+
     def __init__(self, home: Home, noise: SensorNoise, rate_hz: float, rng: np.random.Generator) -> None:
         self.home, self.noise, self.rng = home, noise, rng
         self.field_ned = np.array(field_ned_gauss(home))
         self.sqrt_rate = math.sqrt(rate_hz)
+        self._accel_sd = noise.accel_density_m_s2_rthz * self.sqrt_rate  # m/s^2 per sample
+        self._gyro_sd = noise.gyro_density_rad_s_rthz * self.sqrt_rate  # rad/s per sample
 
     def sample(self, x: Sequence[float], accel_enu: Sequence[float]) -> Px4SensorSample:
         """HIL_SENSOR quantities for state ``x`` (x, y, z, phi, theta, psi, velocities, Euler rates)."""
         phi, theta, psi = x[3], x[4], x[5]
-        n, r = self.noise, self.rng
-        accel = np.array(specific_force_frd(accel_enu, phi, theta, psi))
-        accel += n.accel_density_m_s2_rthz * self.sqrt_rate * r.standard_normal(3)
-        gyro = np.array(flu_to_frd(body_rates(phi, theta, x[9], x[10], x[11])))
-        gyro += n.gyro_density_rad_s_rthz * self.sqrt_rate * r.standard_normal(3)
-        r_ned_frd = ENU_TO_NED @ rotation_zyx(phi, theta, psi) @ FLU_TO_FRD
-        mag = r_ned_frd.T @ self.field_ned + n.mag_gauss * r.standard_normal(3)
-        alt = self.home.alt_m + x[2]
-        return {"accel_frd": tuple(map(float, accel)), "gyro_frd": tuple(map(float, gyro)),
-                "mag_frd_gauss": tuple(map(float, mag)),
-                "abs_pressure_hpa": pressure_hpa(alt) + n.baro_hpa * float(r.standard_normal()),
+        r = rotation_zyx(phi, theta, psi)
+        rates = flu_to_frd(body_rates(phi, theta, x[9], x[10], x[11]))
+        return self.sample_of(specific_force_in(accel_enu, r), rates, ENU_TO_NED @ r @ FLU_TO_FRD, x[2],
+                              self.rng.standard_normal(self.NOISE_DRAWS).tolist())
+
+    def sample_of(self, specific_force_frd: Sequence[float], rates_frd: Sequence[float],
+                  r_ned_frd: np.ndarray, z_m: float, normal: Sequence[float]) -> Px4SensorSample:
+        """:meth:`sample` from what a plant has computed already: the specific force (m/s^2) and
+        body rates (rad/s) in FRD, the attitude (body FRD to NED), the height above home (m),
+        and :data:`NOISE_DRAWS` standard normal draws."""
+        a, g, n = self._accel_sd, self._gyro_sd, self.noise
+        mag = (r_ned_frd.T @ self.field_ned).tolist()
+        alt = self.home.alt_m + z_m
+        return {"accel_frd": tuple(v + a * e for v, e in zip(specific_force_frd, normal[0:3])),
+                "gyro_frd": tuple(v + g * e for v, e in zip(rates_frd, normal[3:6])),
+                "mag_frd_gauss": tuple(v + n.mag_gauss * e for v, e in zip(mag, normal[6:9])),
+                "abs_pressure_hpa": pressure_hpa(alt) + n.baro_hpa * normal[9],
                 "pressure_alt_m": alt, "temperature_c": temperature_c(alt)}

@@ -30,8 +30,8 @@ SEED = 20261216
 def plants() -> dict[str, MultirotorPlant]:
     """The Iris with the default noise, and with GPS noise (drawn only when it is not zero)."""
     noisy_gps = Px4Spec(noise=SensorNoise(gps_horizontal_m=0.3, gps_vertical_m=0.5))
-    return {name: MultirotorPlant({"params": MultirotorParams(), "initial": MultirotorInitial(), "px4": spec},
-                                  0.004, 4, np.random.default_rng(SEED))
+    return {name: MultirotorPlant({"params": MultirotorParams(), "initial": MultirotorInitial(),
+                                   "px4": spec}, 0.004, 4, np.random.default_rng(SEED))
             for name, spec in (("default", Px4Spec()), ("gps_noise", noisy_gps))}
 
 
@@ -43,7 +43,8 @@ def frames(plant: MultirotorPlant, states: list[list[float]], commands: list[lis
         s = plant.px4_sample(x, u)
         sensor, t_usec = s["sensor"], k * STEP_US
         wire = b"".join([
-            codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["truth"], s["accel_frd_mg"]),
+            codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["truth"],
+                                       s["accel_frd_mg"]),
             codec.hil_gps(t_usec, s["gps"]),
             codec.hil_sensor(t_usec, sensor["accel_frd"], sensor["gyro_frd"], sensor["mag_frd_gauss"],
                              sensor["abs_pressure_hpa"], sensor["pressure_alt_m"], sensor["temperature_c"],
