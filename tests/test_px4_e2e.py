@@ -145,6 +145,12 @@ def test_a_px4_like_autopilot_drives_the_plant_in_lockstep(tmp_path: Path, procs
     assert len(rec) >= 500 and rec["z"][499] > 0.1  # it flew on the autopilot's commands
     assert rec["m1"][-1] == 0.0  # and its last row is the safe state
     assert (out / "plant.tlog").stat().st_size > 100_000
+    # The lockstep's own span, for the bench's real-time factor: from the first answer (a step
+    # of the free-run while the autopilot connected) to the last step answered, the 500th.
+    node = json.loads((out / "plant.node.json").read_text())
+    lock = node["lockstep"]
+    assert 0 <= lock["tick"] < 500 and lock["tick"] + lock["steps"] == node["ticks"] == 500
+    assert 0 < lock["wall_s"] < node["wall_s"] and lock["began_unix_s"] < lock["ended_unix_s"]
 
 
 def test_realtime_mode_paces_the_steps_at_the_wall_clock(tmp_path: Path) -> None:

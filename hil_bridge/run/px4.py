@@ -250,7 +250,8 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
         x, u = state["x"], model.safe_input()
         codec = stream.codec
         lockstep_from: int | None = None  # the step lockstep began at
-        t0 = time.perf_counter()
+        t0 = t_lock = time.perf_counter()  # (t_lock: when the first answer came)
+        wall_lock = time.time()
         start_ns = time.monotonic_ns()
         free_run_ns = int(cfg.link.connect_timeout_s * NS_PER_S)  # PX4 boots before it answers
         try:
@@ -314,6 +315,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                     answer = m
                 if answer is not None:  # (in lockstep there always is one, or we raised)
                     if lockstep_from is None:
+                        t_lock, wall_lock = time.perf_counter(), time.time()
                         events.emit("lockstep", tick=k)
                         lockstep_from = k
                     u = px4.from_px4(list(answer.controls))
@@ -330,10 +332,17 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 raise PeerLost(f"lockstep never reached: no valid HIL_ACTUATOR_CONTROLS in {cfg.run.ticks} "
                                f"steps{signing_hint(codec.counters)}")
         finally:
-            out.wall_s = time.perf_counter() - t0
+            end = time.perf_counter()
+            out.wall_s = end - t0
             out.frames = stream.counters()
             out.extra["chains"] = {**core.chain_stats(), **up.stats()}
-            conn.close()  # PX4's clock is ours: closing is how it learns we stopped
+            if lockstep_from is not None:  # the lockstep's own span, before anything is closed
+                out.extra["lockstep"] = {"tick": lockstep_from, "steps": out.ticks - lockstep_from,
+                                         "wall_s": end - t_lock, "began_unix_s": wall_lock,
+                                         "ended_unix_s": time.time()}
+            # PX4's clock is ours: closing is how it learns we stopped. (PX4 v1.16's simulator
+            # thread then spins on the closed socket, a CPU's worth, until PX4 is stopped.)
+            conn.close()
 
     def on_fault(reason: str) -> dict[str, Any]:
         safe = model.safe_input()

@@ -12,6 +12,7 @@ event) to the end, so PX4's boot is not in it.
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -24,7 +25,7 @@ import numpy as np
 from hil_bridge import config
 from hil_bridge.core.constants import NS_PER_S
 from hil_bridge.core.protocols import Px4Plant, hook
-from hil_bridge.core.records import load_record, read_events
+from hil_bridge.core.records import load_record
 from hil_bridge.link.base import PeerLost
 from hil_bridge.link.mavlink_codec import MavlinkCodec
 from hil_bridge.link.mavlink_transport import open_link
@@ -35,6 +36,21 @@ from hil_bridge.run.px4 import SIM_COMPONENT, MavStream, Tlog
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "px4-sitl.toml"
 BUSY_US = 200.0
 """The minimal simulator's third run spins this long per step: about our plant's own step."""
+
+
+def sample_sd(cfg: config.Config) -> np.ndarray:
+    """The standard deviation of the plant's noise on each HIL_SENSOR reading, per sample: the
+    accelerometer (3, m/s^2), gyroscope (3, rad/s), magnetometer (3, gauss) and barometer (hPa).
+
+    The minimal simulator's table noise has these: every sensor varies as the plant's do. PX4
+    fails a sensor that repeats (a barometer with 100 equal readings is STALE), and PX4 turns
+    accelerometer readings into integer steps of g/2048 (4.8 mm/s^2), so a noise well below that
+    (the 1e-3 this simulator once had) is a stream of near-constant readings: either way PX4
+    does less per step than against a live sensor, and the simulator is no reference."""
+    n = cfg.plant.parts["px4"].noise
+    root = math.sqrt(cfg.run.control_rate_hz)
+    return np.array([n.accel_density_m_s2_rthz * root] * 3 + [n.gyro_density_rad_s_rthz * root] * 3
+                    + [n.mag_gauss] * 3 + [n.baro_hpa])
 
 
 def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeout_s: float,
@@ -48,7 +64,7 @@ def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeo
     assert px4 is not None
     s = px4.px4_sample(model.initial_state(), model.safe_input())
     sensor, rate = s["sensor"], cfg.run.control_rate_hz
-    noise = np.random.default_rng(0).normal(0.0, 1e-3, (1024, 6)).tolist()
+    noise = (np.random.default_rng(0).standard_normal((1024, 10)) * sample_sd(cfg)).tolist()
     stop = StopFlag()
     link = open_link(endpoint, "simulator", connect_timeout_s, stop)
     codec = MavlinkCodec(1, SIM_COMPONENT, peer_system_id=system_id)
@@ -62,14 +78,15 @@ def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeo
         while lockstep is None or k < lockstep + int(sim_s * rate):
             t_usec = k * 1_000_000 // rate
             n = noise[k % 1024]
-            accel = [a + e for a, e in zip(sensor["accel_frd"], n[:3])]
-            gyro = [g + e for g, e in zip(sensor["gyro_frd"], n[3:])]
+            accel = [a + e for a, e in zip(sensor["accel_frd"], n[0:3])]
+            gyro = [g + e for g, e in zip(sensor["gyro_frd"], n[3:6])]
+            mag = [b + e for b, e in zip(sensor["mag_frd_gauss"], n[6:9])]
             msgs = [codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["truth"],
                                                s["accel_frd_mg"])]
             if k % 25 == 0:
                 msgs.append(codec.hil_gps(t_usec, s["gps"]))
-            msgs.append(codec.hil_sensor(t_usec, accel, gyro, sensor["mag_frd_gauss"],
-                                         sensor["abs_pressure_hpa"], sensor["pressure_alt_m"],
+            msgs.append(codec.hil_sensor(t_usec, accel, gyro, mag, sensor["abs_pressure_hpa"] + n[9],
+                                         sensor["pressure_alt_m"],
                                          sensor["temperature_c"]))
             if lockstep is not None and busy_us > 0:
                 spin = time.perf_counter() + busy_us * 1e-6
@@ -100,16 +117,24 @@ def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeo
             "px4_cpu_us_per_step": cpu / (sim_s * rate) * 1e6}
 
 
-def _plant_factor(run: Path, rate: int) -> dict[str, float]:
-    ev = read_events(run)
-    lock = next(e for e in ev if e.get("event") == "lockstep")
-    end = next(e for e in ev if e.get("event") == "exit" and e.get("source") == "plant")
-    ticks = int(json.loads((run / "plant.node.json").read_text())["ticks"])
-    sim_s = (ticks - lock["tick"]) / rate
-    wall = end["wall_time"] - lock["wall_time"]
+def _plant_factor(run: Path, rate: int, cpu: list[tuple[float, float]]) -> dict[str, float]:
+    """The plant's lockstep figures, from its node.json: the real-time factor over its lockstep
+    span (first answer to last step, as the minimal simulator's), its share spent waiting for
+    PX4, and PX4's CPU time per step over that span, from ``cpu`` (PX4's CPU time, polled:
+    (unix time, s) pairs); also PX4's CPU share after the plant closed the link."""
+    lock = json.loads((run / "plant.node.json").read_text())["lockstep"]
+    sim_s, wall = lock["steps"] / rate, lock["wall_s"]
     rtt = load_record(run / "plant")["rtt_ns"][int(lock["tick"]):]
-    return {"lockstep_tick": float(lock["tick"]), "lockstep_s": sim_s, "realtime_factor": sim_s / wall,
-            "waiting_share": float(rtt[rtt > 0].sum()) / 1e9 / wall}
+    inside = [(t, c) for t, c in cpu if lock["began_unix_s"] <= t <= lock["ended_unix_s"]]
+    after = [(t, c) for t, c in cpu if t > lock["ended_unix_s"]]
+    (t0, c0), (t1, c1) = inside[0], inside[-1]
+    steps = lock["steps"] * (t1 - t0) / (lock["ended_unix_s"] - lock["began_unix_s"])
+    figures = {"lockstep_tick": float(lock["tick"]), "lockstep_s": sim_s, "realtime_factor": sim_s / wall,
+               "waiting_share": float(rtt[rtt > 0].sum()) / 1e9 / wall,
+               "px4_cpu_us_per_step": (c1 - c0) / steps * 1e6}
+    if len(after) > 1:
+        figures["px4_cpu_share_after_close"] = (after[-1][1] - c1) / (after[-1][0] - t1)
+    return figures
 
 
 def _cpu_s(pid: int) -> float:
@@ -119,14 +144,13 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _px4_cpu_in_lockstep(node: subprocess.Popen[bytes], pid: int, run: Path) -> float:
-    """PX4's CPU time (s) from the plant's ``lockstep`` event to the plant's exit (polled)."""
-    start: float | None = None
+def _px4_cpu_while(node: subprocess.Popen[bytes], pid: int) -> list[tuple[float, float]]:
+    """PX4's CPU time (s) every 10 ms while the plant node runs, with the unix time of each."""
+    out = []
     while node.poll() is None:
-        if start is None and any(e.get("event") == "lockstep" for e in read_events(run)):
-            start = _cpu_s(pid)
+        out.append((time.time(), _cpu_s(pid)))
         time.sleep(0.01)
-    return _cpu_s(pid) - (start if start is not None else 0.0)
+    return out
 
 
 def px4_factors(build: Px4Build, sim_s: float, rounds: int = 1) -> dict[str, dict[str, float]]:
@@ -162,10 +186,7 @@ def _one_round(build: Px4Build, sim_s: float) -> dict[str, dict[str, float]]:
                          "--set", f"link.autopilot_system_id={ports.system_id}"],
                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                     px4 = Px4Process(build, ports, run / "px4", run / "px4.log")
-                    cpu = _px4_cpu_in_lockstep(node, px4.pid, run)
-                    figures = _plant_factor(run, cfg.run.control_rate_hz)
-                    steps = figures["lockstep_s"] * cfg.run.control_rate_hz
-                    figures["px4_cpu_us_per_step"] = cpu / steps * 1e6
+                    figures = _plant_factor(run, cfg.run.control_rate_hz, _px4_cpu_while(node, px4.pid))
                 else:
                     px4 = Px4Process(build, ports, run / "px4", run / "px4.log")
                     span = out["plant"]["lockstep_s"]  # the same simulated span as the plant's
@@ -194,7 +215,7 @@ def px4_rows(build_dir: str | None, quick: bool) -> list[str]:
     plant, minimal, busy = f["plant"], f["minimal"], f["minimal_busy"]
     ratio = plant["realtime_factor"] / minimal["realtime_factor"]
     verdict = "met" if ratio >= 0.8 else "NOT met"
-    return [f"   best of {1 if quick else 3} runs of {plant['lockstep_s']:.1f} s of lockstep each (from "
+    rows = [f"   best of {1 if quick else 3} runs of {plant['lockstep_s']:.1f} s of lockstep each (from "
             "PX4's first answer), PX4 disarmed on the ground (stock none_iris)",
             f"   against our plant:          {plant['realtime_factor']:6.2f}x real time",
             f"   against a minimal simulator: {minimal['realtime_factor']:6.2f}x real time (same messages, "
@@ -205,6 +226,11 @@ def px4_rows(build_dir: str | None, quick: bool) -> list[str]:
             f"plant, {minimal['px4_cpu_us_per_step']:.0f} us against the minimal simulator",
             f"   the minimal simulator spinning {BUSY_US:g} us before each step (about the plant's own "
             f"step): {busy['realtime_factor']:.2f}x real time"]
+    if "px4_cpu_share_after_close" in plant:  # (not in the figures above: PX4 v1.16's simulator thread)
+        rows.append(f"   once the plant has closed the link, until it is stopped, PX4 takes "
+                    f"{plant['px4_cpu_share_after_close']:.0%} of a CPU (its simulator thread spins on the "
+                    "closed socket)")
+    return rows
 
 
 def main(argv: list[str]) -> Any:
