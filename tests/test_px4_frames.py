@@ -84,6 +84,44 @@ def test_the_plant_sends_px4_the_same_bytes_as_before() -> None:
         assert len(got) == len(data["sha256"][name]) == 300
 
 
+def test_the_codecs_framing_is_pymavlinks_byte_for_byte() -> None:
+    """HIL_SENSOR, HIL_GPS and HIL_STATE_QUATERNION framed by the codec against pymavlink's own
+    encode and pack: random values, zeros at the payload's end (which MAVLink 2 cuts off, all
+    of them: a payload of zeros keeps one byte), other identities and sequence numbers."""
+    rng = np.random.default_rng(3)
+    for case in range(400):
+        codec = MavlinkCodec(int(rng.integers(1, 256)), int(rng.integers(0, 256)))
+        mav = codec.mav
+        mav.seq = int(rng.integers(0, 256))
+        zero = case % 4 == 0  # every field that may be zero is
+        f = [0.0] * 16 if zero else rng.normal(0.0, 100.0, 16).tolist()
+        i = [0] * 16 if zero else rng.integers(-30000, 30000, 16).tolist()
+        t = int(rng.integers(0, 2**63)) if case % 8 else 0
+        gps = {"fix_type": abs(i[0]) % 256, "lat": i[1] * 9999, "lon": i[2] * 9999, "alt": i[3] * 99,
+               "eph": abs(i[4]), "epv": abs(i[5]), "vel": abs(i[6]), "vn": i[7], "ve": i[8], "vd": i[9],
+               "cog": abs(i[10]), "satellites_visible": abs(i[11]) % 256}
+        bits = 0 if zero else int(rng.integers(0, 2**13))
+        assert codec.hil_sensor(t, f[0:3], f[3:6], f[6:9], f[9], f[10], f[11], bits) == bytes(
+            mav.hil_sensor_encode(t, *f[0:9], f[9], 0.0, f[10], f[11], bits, 0).pack(mav))
+        assert codec.hil_gps(t, gps) == bytes(mav.hil_gps_encode(
+            t, gps["fix_type"], gps["lat"], gps["lon"], gps["alt"], gps["eph"], gps["epv"], gps["vel"],
+            gps["vn"], gps["ve"], gps["vd"], gps["cog"], gps["satellites_visible"]).pack(mav))
+        assert codec.hil_state_quaternion(t, f[0:4], f[4:7], gps, i[12:15]) == bytes(
+            mav.hil_state_quaternion_encode(t, f[0:4], *f[4:7], gps["lat"], gps["lon"], gps["alt"], gps["vn"],
+                                            gps["ve"], gps["vd"], 0, 0, *i[12:15]).pack(mav))
+
+
+def test_signed_messages_are_still_framed_by_pymavlink() -> None:
+    key = bytes(range(32))
+    ours, theirs = (MavlinkCodec(1, SIM_COMPONENT, signing_key=key) for _ in range(2))
+    theirs.mav.signing.timestamp = ours.mav.signing.timestamp
+    wire = ours.hil_sensor(4000, (0.1, -0.2, -9.8), (0.01, 0.02, 0.03), (0.2, 0.01, 0.43), 955.9, 488.0, 11.8)
+    mav = theirs.mav
+    assert wire == bytes(mav.hil_sensor_encode(4000, 0.1, -0.2, -9.8, 0.01, 0.02, 0.03, 0.2, 0.01, 0.43,
+                                               955.9, 0.0, 488.0, 11.8, ALL_SENSOR_BITS, 0).pack(mav))
+    assert len(wire) > 13 and MavlinkCodec(1, 1, signing_key=key).parse(wire)  # signed, and it checks
+
+
 if __name__ == "__main__":
     DATA.parent.mkdir(exist_ok=True)
     DATA.write_text(json.dumps(record()) + "\n")

@@ -1,5 +1,10 @@
-"""MAVLink 2 for the PX4 simulator interface, through pymavlink (common dialect, never
-hand-framed).
+"""MAVLink 2 for the PX4 simulator interface, through pymavlink (common dialect).
+
+The plant's three messages of every step (HIL_STATE_QUATERNION, HIL_GPS, HIL_SENSOR) are framed
+here from pymavlink's own definitions (each message's payload struct, id and CRC extra, and its
+CRC function), byte for byte as pymavlink's ``pack`` frames them (``tests/test_px4_frames.py``),
+without the message object and header object pymavlink builds for each: a third of the time.
+Signed, they go through pymavlink's ``pack``; everything else always does.
 
 The plant side sends HIL_SENSOR, HIL_GPS and HIL_STATE_QUATERNION and receives
 HIL_ACTUATOR_CONTROLS; an autopilot side does the reverse. Decoding goes through pymavlink's
@@ -18,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import struct
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -52,6 +58,32 @@ def load_signing_key(path: str) -> bytes:
                          "`python -c 'import secrets; print(secrets.token_hex(32))'`")
     return key
 
+
+class _Framing:
+    """One message kind's unsigned MAVLink 2 framing, as pymavlink's ``MAVLink_message._pack``
+    does it: the payload with its trailing zero bytes cut (one byte kept at least), a header
+    (0xFD, length, no flags, ``seq``, system, component, the 3-byte id), the CRC-16/MCRF4XX of
+    all but the magic byte and then the kind's CRC extra, little-endian."""
+
+    HEADER = struct.Struct("<BBBBBBB")
+    CRC = struct.Struct("<H")
+
+    def __init__(self, kind: Any) -> None:
+        self.payload: struct.Struct = kind.unpacker
+        self.msgid = bytes((kind.id & 0xFF, (kind.id >> 8) & 0xFF, kind.id >> 16))
+        self.crc_extra = bytes((kind.crc_extra,))
+
+    def frame(self, mav: Any, *fields: Any) -> bytes:
+        packed = self.payload.pack(*fields)
+        body = packed.rstrip(b"\0") or packed[:1]
+        head = self.HEADER.pack(253, len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent) + self.msgid
+        crc = mavlink2.x25crc(head[1:] + body + self.crc_extra).crc
+        return head + body + self.CRC.pack(crc)
+
+
+_HIL_SENSOR = _Framing(mavlink2.MAVLink_hil_sensor_message)
+_HIL_GPS = _Framing(mavlink2.MAVLink_hil_gps_message)
+_HIL_STATE_QUATERNION = _Framing(mavlink2.MAVLink_hil_state_quaternion_message)
 
 SIGNATURE_BYTES = 6
 """MAVLink 2 signing: the signature is the first 6 bytes of sha256(secret + header + payload +
@@ -95,22 +127,31 @@ class MavlinkCodec:
     def hil_sensor(self, time_usec: int, accel_frd: Sequence[float], gyro_frd: Sequence[float],
                    mag_frd_gauss: Sequence[float], abs_pressure_hpa: float, pressure_alt_m: float,
                    temperature_c: float, fields_updated: int = ALL_SENSOR_BITS, sensor_id: int = 0) -> bytes:
-        msg = self.mav.hil_sensor_encode(time_usec, *accel_frd, *gyro_frd, *mag_frd_gauss, abs_pressure_hpa,
-                                         0.0, pressure_alt_m, temperature_c, fields_updated, sensor_id)
-        return bytes(msg.pack(self.mav))
+        fields = (time_usec, *accel_frd, *gyro_frd, *mag_frd_gauss, abs_pressure_hpa, 0.0, pressure_alt_m,
+                  temperature_c, fields_updated, sensor_id)
+        if self.mav.signing.sign_outgoing:
+            return bytes(self.mav.hil_sensor_encode(*fields).pack(self.mav))
+        return _HIL_SENSOR.frame(self.mav, *fields)
 
     def hil_gps(self, time_usec: int, gps: dict[str, int]) -> bytes:
-        msg = self.mav.hil_gps_encode(time_usec, gps["fix_type"], gps["lat"], gps["lon"], gps["alt"],
-                                      gps["eph"], gps["epv"], gps["vel"], gps["vn"], gps["ve"], gps["vd"],
-                                      gps["cog"], gps["satellites_visible"])
-        return bytes(msg.pack(self.mav))
+        if self.mav.signing.sign_outgoing:
+            msg = self.mav.hil_gps_encode(time_usec, gps["fix_type"], gps["lat"], gps["lon"], gps["alt"],
+                                          gps["eph"], gps["epv"], gps["vel"], gps["vn"], gps["ve"], gps["vd"],
+                                          gps["cog"], gps["satellites_visible"])
+            return bytes(msg.pack(self.mav))
+        return _HIL_GPS.frame(self.mav, time_usec, gps["lat"], gps["lon"], gps["alt"], gps["eph"], gps["epv"],
+                              gps["vel"], gps["vn"], gps["ve"], gps["vd"], gps["cog"], gps["fix_type"],
+                              gps["satellites_visible"], 0, 0)  # (wire order; id and yaw 0)
 
     def hil_state_quaternion(self, time_usec: int, q_wxyz: Sequence[float], rates_frd: Sequence[float],
                              gps: dict[str, int], accel_frd_mg: Sequence[int]) -> bytes:
-        msg = self.mav.hil_state_quaternion_encode(
-            time_usec, list(q_wxyz), *rates_frd, gps["lat"], gps["lon"], gps["alt"], gps["vn"], gps["ve"],
-            gps["vd"], 0, 0, *accel_frd_mg)
-        return bytes(msg.pack(self.mav))
+        if self.mav.signing.sign_outgoing:
+            msg = self.mav.hil_state_quaternion_encode(
+                time_usec, list(q_wxyz), *rates_frd, gps["lat"], gps["lon"], gps["alt"], gps["vn"], gps["ve"],
+                gps["vd"], 0, 0, *accel_frd_mg)
+            return bytes(msg.pack(self.mav))
+        return _HIL_STATE_QUATERNION.frame(self.mav, time_usec, *q_wxyz, *rates_frd, gps["lat"], gps["lon"],
+                                           gps["alt"], gps["vn"], gps["ve"], gps["vd"], 0, 0, *accel_frd_mg)
 
     def hil_actuator_controls(self, time_usec: int, controls: Sequence[float], armed: bool,
                               lockstep: bool = True) -> bytes:
