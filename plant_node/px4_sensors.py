@@ -133,11 +133,12 @@ class Px4Sensors:
         """:meth:`sample` from what a plant has computed already: the specific force (m/s^2) and
         body rates (rad/s) in FRD, the attitude (body FRD to NED), the height above home (m),
         and :data:`NOISE_DRAWS` standard normal draws."""
-        a, g, n = self._accel_sd, self._gyro_sd, self.noise
-        mag = (r_ned_frd.T @ self.field_ned).tolist()
+        a, g, b, n = self._accel_sd, self._gyro_sd, self.noise.mag_gauss, normal
+        f, w = specific_force_frd, rates_frd
+        m = (r_ned_frd.T @ self.field_ned).tolist()
         alt = self.home.alt_m + z_m
-        return {"accel_frd": tuple(v + a * e for v, e in zip(specific_force_frd, normal[0:3])),
-                "gyro_frd": tuple(v + g * e for v, e in zip(rates_frd, normal[3:6])),
-                "mag_frd_gauss": tuple(v + n.mag_gauss * e for v, e in zip(mag, normal[6:9])),
-                "abs_pressure_hpa": pressure_hpa(alt) + n.baro_hpa * normal[9],
+        return {"accel_frd": (f[0] + a * n[0], f[1] + a * n[1], f[2] + a * n[2]),
+                "gyro_frd": (w[0] + g * n[3], w[1] + g * n[4], w[2] + g * n[5]),
+                "mag_frd_gauss": (m[0] + b * n[6], m[1] + b * n[7], m[2] + b * n[8]),
+                "abs_pressure_hpa": pressure_hpa(alt) + self.noise.baro_hpa * n[9],
                 "pressure_alt_m": alt, "temperature_c": temperature_c(alt)}

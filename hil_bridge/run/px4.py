@@ -254,6 +254,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
         wall_lock = time.time()
         start_ns = time.monotonic_ns()
         free_run_ns = int(cfg.link.connect_timeout_s * NS_PER_S)  # PX4 boots before it answers
+        row: list[float] | None = None  # the last step's record row, written once the next step is sent
         try:
             paced = cfg.run.mode == "realtime"
             for k in range(cfg.run.ticks):
@@ -288,6 +289,9 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                     raise PeerLost(f"no HIL_ACTUATOR_CONTROLS within {cfg.link.connect_timeout_s:g} s of "
                                    f"free-running: lockstep never reached{signing_hint(codec.counters)}")
                 stream.send(*msgs)
+                if row is not None:  # (while PX4 computes its answer, not before the step is sent)
+                    rec.write(row)
+                    row = None
                 # Free-run: wait at most until the next step's wall time. Lockstep: for this answer.
                 if lockstep_from is not None:
                     deadline = sent + int(cfg.link.timeout_s * NS_PER_S) if expect else sent
@@ -324,7 +328,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 rtt = time.monotonic_ns() - sent if answer is not None else -1
                 timeline = core.timeline(k)
                 # A step sent while free-running is not a miss: no answer was due (PX4 is booting).
-                rec.write(core.row(k, x, timeline[0][1], lateness, rtt, 0))
+                row = core.row(k, x, timeline[0][1], lateness, rtt, 0)
                 x = core.advance(x, timeline, k)
                 state["x"], state["tick"] = x, k + 1
                 out.ticks = k + 1
@@ -333,6 +337,8 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                                f"steps{signing_hint(codec.counters)}")
         finally:
             end = time.perf_counter()
+            if row is not None:
+                rec.write(row)
             out.wall_s = end - t0
             out.frames = stream.counters()
             out.extra["chains"] = {**core.chain_stats(), **up.stats()}
