@@ -93,6 +93,25 @@ def test_an_instance_whose_port_is_in_use_is_refused(tmp_path: Path) -> None:
     assert not (tmp_path / "run").exists()
 
 
+def test_an_instance_reservation_is_exclusive_and_leaves_no_file() -> None:
+    """``hil px4``'s hold on an instance (an flock on /tmp/hil-px4-instance-N.lock): a second
+    hold on it is refused while the first lasts, and releasing it removes the file."""
+    from hil_bridge.core.errors import ConfigError
+    from hil_bridge.run.autopilot import reservation_path, reserve_instance
+    held = reserve_instance(None)
+    path = reservation_path(held.instance)
+    try:
+        assert path.exists()
+        with pytest.raises(ConfigError, match=f"instance {held.instance} is reserved by another hil px4"):
+            reserve_instance(held.instance)
+    finally:
+        held.release()
+    assert not path.exists()
+    again = reserve_instance(held.instance)  # free again
+    again.release()
+    assert not path.exists()
+
+
 def _can_listen(sock: socket.socket, port: int) -> bool:
     try:
         sock.bind(("127.0.0.1", port))

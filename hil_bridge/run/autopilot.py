@@ -179,14 +179,22 @@ def instance_problem(instance: int) -> str | None:
     return None
 
 
+def reservation_path(instance: int) -> Path:
+    """The file whose flock holds PX4 instance ``instance`` for one run of ours."""
+    return Path(f"/tmp/hil-px4-instance-{instance}.lock")
+
+
 class Reservation:
     """PX4 instance ``instance`` held for one run by an flock of ours (two ``hil px4`` never pick
-    the same instance); released by :meth:`release`."""
+    the same instance); released by :meth:`release`, which removes the file."""
 
     def __init__(self, instance: int, file: IO[bytes]) -> None:
         self.instance, self.file = instance, file
 
     def release(self) -> None:
+        """Remove the lock file while it is still locked, then unlock it (one that opened it
+        meanwhile finds it gone once it holds the lock: :func:`reserve_instance`)."""
+        reservation_path(self.instance).unlink(missing_ok=True)
         self.file.close()
 
 
@@ -194,9 +202,12 @@ def reserve_instance(wanted: int | None) -> Reservation:
     """Instance ``wanted``, or the first free one; ConfigError if it (or every one) is taken."""
     problems = []
     for i in (wanted,) if wanted is not None else INSTANCES:
-        f = open(f"/tmp/hil-px4-instance-{i}.lock", "ab")
+        path = reservation_path(i)
+        f = open(path, "ab")
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if os.stat(path).st_ino != os.fstat(f.fileno()).st_ino:  # released and removed meanwhile
+                raise FileNotFoundError(path)
         except OSError:
             f.close()
             problems.append(f"instance {i} is reserved by another hil px4")
