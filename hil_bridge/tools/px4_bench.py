@@ -34,19 +34,19 @@ from hil_bridge.run.cores import PlantCore, StopFlag
 from hil_bridge.run.px4 import SIM_COMPONENT, MavStream, Tlog
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "px4-sitl.toml"
-BUSY_US = 200.0
-"""The minimal simulator's third run spins this long per step: about our plant's own step."""
+BUSY_US = 100.0
+"""The minimal simulator's third run spins this long per step: about our plant's own step, as
+the plant's round trips put it (the wall time of its lockstep less the time spent waiting)."""
 
 
 def sample_sd(cfg: config.Config) -> np.ndarray:
     """The standard deviation of the plant's noise on each HIL_SENSOR reading, per sample: the
     accelerometer (3, m/s^2), gyroscope (3, rad/s), magnetometer (3, gauss) and barometer (hPa).
 
-    The minimal simulator's table noise has these: every sensor varies as the plant's do. PX4
-    fails a sensor that repeats (a barometer with 100 equal readings is STALE), and PX4 turns
-    accelerometer readings into integer steps of g/2048 (4.8 mm/s^2), so a noise well below that
-    (the 1e-3 this simulator once had) is a stream of near-constant readings: either way PX4
-    does less per step than against a live sensor, and the simulator is no reference."""
+    The minimal simulator's table noise has these, so that every sensor varies as the plant's
+    do: PX4 fails a sensor that repeats (with the barometer and magnetometer constant, as this
+    simulator once sent them, PX4's console says ``BARO #1 failed: STALE!``), and a PX4 with a
+    failed sensor is not the PX4 the plant is measured against."""
     n = cfg.plant.parts["px4"].noise
     root = math.sqrt(cfg.run.control_rate_hz)
     return np.array([n.accel_density_m_s2_rthz * root] * 3 + [n.gyro_density_rad_s_rthz * root] * 3
@@ -214,6 +214,8 @@ def px4_rows(build_dir: str | None, quick: bool) -> list[str]:
     f = px4_factors(px4_build(build_dir), sim_s, 1 if quick else 3)
     plant, minimal, busy = f["plant"], f["minimal"], f["minimal_busy"]
     ratio = plant["realtime_factor"] / minimal["realtime_factor"]
+    step_us = 1e6 / config.load(CONFIG).run.control_rate_hz / plant["realtime_factor"]  # wall time a step
+    own_us = (1.0 - plant["waiting_share"]) * step_us
     verdict = "met" if ratio >= 0.8 else "NOT met"
     rows = [f"   best of {1 if quick else 3} runs of {plant['lockstep_s']:.1f} s of lockstep each (from "
             "PX4's first answer), PX4 disarmed on the ground (stock none_iris)",
@@ -221,7 +223,8 @@ def px4_rows(build_dir: str | None, quick: bool) -> list[str]:
             f"   against a minimal simulator: {minimal['realtime_factor']:6.2f}x real time (same messages, "
             "no physics)",
             f"   ratio {ratio:.2f} (goal >= 0.8: {verdict}); against the plant, {plant['waiting_share']:.0%} "
-            "of the wall time was spent waiting for PX4's answer, the rest in the plant's step",
+            "of the wall time was spent waiting for PX4's answer (send to answer), the rest in the plant's "
+            f"step: {own_us:.0f} us of {step_us:.0f} us a step",
             f"   PX4's CPU time per lockstep step: {plant['px4_cpu_us_per_step']:.0f} us against the "
             f"plant, {minimal['px4_cpu_us_per_step']:.0f} us against the minimal simulator",
             f"   the minimal simulator spinning {BUSY_US:g} us before each step (about the plant's own "
