@@ -29,7 +29,7 @@ from hil_bridge.board.plan import RX_IDEAL, RX_RAW, SAFE, ChainPlan, plan_chains
 from hil_bridge.core.compiled import finite_sum, kernel, parallel_kernel, prange
 from hil_bridge.core.protocols import Pairing, SwarmFlight, law_extras
 from hil_bridge.core.records import controller_layout, plant_layout
-from hil_bridge.run.offline import BLOCK_TICKS, Diverged
+from hil_bridge.run.offline import Diverged
 from plant_node.quadrotor import QuadrotorPlant, advance_state, mix_speeds
 
 DONE, LAW_DIVERGED, PLANT_DIVERGED = range(3)
@@ -232,8 +232,9 @@ class Flights:
 
 
 class Flown:
-    """One run of :class:`Flights`, already flown: :meth:`run` hands its rows over in blocks,
-    as the ordinary loop does, and raises as it does where the run diverged."""
+    """One run of :class:`Flights`, already flown: :meth:`run` hands all its rows over at once
+    (views of the flights' arrays, not copies), and raises as the ordinary loop does where the run
+    diverged."""
 
     def __init__(self, flights: Flights, p: int) -> None:
         self.flights, self.p = flights, p
@@ -244,8 +245,8 @@ class Flown:
         if n != f.cfg.run.ticks:
             raise ValueError(f"a compiled run flies all its {f.cfg.run.ticks} ticks, not {n}")
         prows, crows = f.rows(p)
-        for k in range(0, len(prows), BLOCK_TICKS):
-            write(prows[k:k + BLOCK_TICKS], crows[k:k + BLOCK_TICKS])
+        if len(prows) or len(crows):
+            write(prows, crows)
         k, why = int(f.done[p]), int(f.why[p])
         self.ticks = k
         t = k / f.cfg.run.control_rate_hz
@@ -271,10 +272,10 @@ def _qualifies(plant: Any, ctrl: Any) -> ChainPlan | None:
     return plan_chains(plant, ctrl)
 
 
-def fly_cores(cores: Sequence[tuple[Any, Any]], parallel: bool = True) -> Flights | None:
-    """Fly the runs of these fresh cores (:class:`hil_bridge.run.cores.PlantCore`,
-    ``ControllerCore``) at once, or None if any of them needs the ordinary loop: another plant,
-    another law than the first's, a different tick layout, or chains the plan does not cover."""
+def _plans(cores: Sequence[tuple[Any, Any]]) -> list[ChainPlan] | None:
+    """The chains' plans of these fresh cores (:class:`hil_bridge.run.cores.PlantCore`,
+    ``ControllerCore``), or None if any of them needs the ordinary loop: another plant, another
+    law than the first's, a different tick layout, or chains the plan does not cover."""
     first_plant, first_ctrl = cores[0]
     layout = (first_plant.cfg.run.ticks, first_plant.cfg.run.control_rate_hz, first_plant.cfg.substeps)
     plans = []
@@ -287,6 +288,15 @@ def fly_cores(cores: Sequence[tuple[Any, Any]], parallel: bool = True) -> Flight
         if plan is None:
             return None
         plans.append(plan)
+    return plans
+
+
+def fly_cores(cores: Sequence[tuple[Any, Any]], parallel: bool = True) -> Flights | None:
+    """Fly the runs of these fresh cores at once, or None if any of them needs the ordinary
+    loop (:func:`_plans`)."""
+    plans = _plans(cores)
+    if plans is None:
+        return None
     flights = Flights(cores, plans)
     flights.fly(parallel)
     return flights
@@ -315,8 +325,9 @@ def simulate_swarm(cfgs: Sequence[Any]) -> SwarmFlight | None:
 
 
 class Lane:
-    """The compiled loop of one offline run (``hil sim``): :func:`fly_run` called once, from
-    here (no thread pool), when the loop runs."""
+    """The compiled loop of one offline run (``hil sim``, and each of a sweep's points):
+    :func:`fly_run` called once, from the thread that runs the loop, when it runs (the kernel
+    lets go of the GIL: other threads' Python goes on meanwhile)."""
 
     def __init__(self, plant: Any, ctrl: Any, plan: ChainPlan) -> None:
         self.plant, self.ctrl, self.plan = plant, ctrl, plan
@@ -338,10 +349,14 @@ def lane(plant: Any, ctrl: Any) -> Lane | None:
     return None if plan is None else Lane(plant, ctrl, plan)
 
 
-def lanes(cores: Sequence[tuple[Any, Any]]) -> list[Flown] | None:
-    """These runs flown at once on the machine's cores, or None (:func:`fly_cores`)."""
-    flights = fly_cores(cores)
-    return None if flights is None else [flights.loop(p) for p in range(len(cores))]
+def lanes(cores: Sequence[tuple[Any, Any]]) -> list[Lane] | None:
+    """Each run's compiled loop (:class:`Lane`), or None if any of them needs the ordinary loop
+    (:func:`_plans`, all checked before any flies). Their caller runs them on threads, each
+    flight with its record writing and summary (``hil_bridge.run.cores.simulate_many``): the
+    flights, outside the GIL, overlap the others' Python (one ``prange`` call over all of them
+    left the cores idle while the Python before and after it ran)."""
+    plans = _plans(cores)
+    return None if plans is None else [Lane(plant, ctrl, plan) for (plant, ctrl), plan in zip(cores, plans)]
 
 
 PAIRING = Pairing(swarm=simulate_swarm, lane=lane, lanes=lanes)

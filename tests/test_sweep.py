@@ -116,6 +116,47 @@ def test_points_flown_at_once_give_the_rows_of_the_python_loop_one_by_one(
         assert all(a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]) for k in a)  # NaN: an empty cell
 
 
+def test_points_flown_at_once_write_their_records_only_when_kept(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Flown at once, a point whose records are not kept is summarised from memory: no record
+    rows reach the disk, and each folder ends with the files of the Python loop's (which
+    writes them and removes them). With --keep-records the records on disk are the Python
+    loop's, bit for bit, and so are the rows."""
+    from hil_bridge.core import records
+    from hil_bridge.core.records import load_record
+    opened: list[str] = []
+
+    def spy(path: Any, mode: str = "r", *args: Any, **kwargs: Any) -> Any:
+        if str(path).endswith(".f64") and "w" in mode:
+            opened.append(str(path))
+        return open(path, mode, *args, **kwargs)
+
+    args = ["sweep", str(BENCH), "--grid", "link.up.delay_s=0.0005,0.1", "--seeds", "2",
+            "--set", "run.duration_s=0.5", "--plot", "metrics.z.itae"]
+    monkeypatch.setattr(records, "open", spy, raising=False)
+    assert cli.main([*args, "--workers", "2", "--out", str(tmp_path / "at-once")]) == 0
+    assert opened == []
+    assert cli.main([*args, "--workers", "2", "--keep-records", "--out", str(tmp_path / "kept")]) == 0
+    assert len(opened) == 8  # 4 runs, 2 records each
+    monkeypatch.setenv("HIL_PYTHON_LOOP", "1")
+    for name, extra in (("python", []), ("python-kept", ["--keep-records"])):
+        assert cli.main([*args, "--workers", "1", *extra, "--out", str(tmp_path / name)]) == 0
+
+    def files(out: Path) -> list[list[str]]:
+        return [sorted(f.name for f in d.iterdir()) for d in sorted((out / "runs").iterdir())]
+
+    assert files(tmp_path / "at-once") == files(tmp_path / "python")
+    assert files(tmp_path / "kept") == files(tmp_path / "python-kept")
+    assert any(f.endswith(".f64") for f in files(tmp_path / "kept")[0])
+    for a, b in zip(sorted((tmp_path / "kept" / "runs").iterdir()),
+                    sorted((tmp_path / "python-kept" / "runs").iterdir())):
+        for rec in ("plant", "controller"):
+            ra, rb = load_record(a / rec), load_record(b / rec)
+            assert len(ra) > 0 and ra.data.tobytes() == rb.data.tobytes()
+    for out in ("at-once", "kept"):
+        assert (tmp_path / out / "sweep.csv").read_text() == (tmp_path / "python" / "sweep.csv").read_text()
+
+
 def test_a_swept_link_value_wins_over_the_bench_and_hil_rows_equal_offline_rows(tmp_path: Path) -> None:
     args = ["sweep", str(QUAD), "--grid", "link.up.delay_s=0.004", "--with-bench", str(BENCH),
             "--set", "run.duration_s=0.5", "--plot", "metrics.z.itae"]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,28 +19,43 @@ BLOCK_ROWS = 1 << 13
 
 @dataclass(frozen=True)
 class _Header:
-    """A record's layout (its ``.json``) and its whole rows on disk."""
+    """A record's layout (its ``.json``) and its whole rows: on disk, or ``data`` in memory."""
 
     base: Path
     columns: tuple[str, ...]
+    units: tuple[str, ...]
+    timing: tuple[str, ...]
     groups: dict[str, tuple[str, ...]]
     rows: int
+    data: np.ndarray | None = None
 
     def col(self, name: str) -> int:
         return self.columns.index(name)
 
     def blocks(self, stop: int) -> Iterator[np.ndarray]:
-        return read_blocks(self.base, len(self.columns), 0, stop, BLOCK_ROWS)
+        """Rows 0 to ``stop`` in blocks of :data:`BLOCK_ROWS` (the same blocks from memory)."""
+        if self.data is None:
+            return read_blocks(self.base, len(self.columns), 0, stop, BLOCK_ROWS)
+        data = self.data
+        return (data[a:min(a + BLOCK_ROWS, stop)] for a in range(0, stop, BLOCK_ROWS))
+
+    def record(self) -> Record:
+        """The whole record, mapped read-only from disk (not read into memory), or in memory."""
+        if self.data is None:
+            return load_record(self.base, mmap=True)
+        return Record(self.base.name, self.columns, self.units, self.timing, self.data, self.groups)
 
 
-def _header(run_dir: Path, name: str) -> _Header | None:
+def _header(run_dir: Path, name: str, data: np.ndarray | None = None) -> _Header | None:
     path = run_dir / f"{name}.json"
     if not path.exists():
         return None
     h = json.loads(path.read_text())
     columns = tuple(h["columns"])
     groups = {k: tuple(v) for k, v in h.get("groups", {}).items()}
-    return _Header(run_dir / name, columns, groups, record_rows(run_dir / name))
+    rows = record_rows(run_dir / name) if data is None else len(data)
+    return _Header(run_dir / name, columns, tuple(h.get("units", ())), tuple(h.get("timing", ())),
+                   groups, rows, data)
 
 
 def _node(run_dir: Path, role: str) -> dict[str, Any] | None:
@@ -72,8 +87,8 @@ def _plant_analysis(run_dir: Path, plant: _Header | None, ctrl: _Header | None,
         return {}
     import tomllib
     resolved = tomllib.loads((run_dir / "config.toml").read_text())
-    p: Record = load_record(plant.base, mmap=True)
-    c: Record | None = load_record(ctrl.base, mmap=True) if ctrl is not None else None
+    p = plant.record()
+    c = ctrl.record() if ctrl is not None else None
     return summarizes.summarize(p, c, resolved, min(ticks, len(p)))
 
 
@@ -84,10 +99,10 @@ def _tracking(ctrl: _Header, truth: _Header, ticks: int) -> tuple[dict[str, Any]
     for them, so the truth is then read at the ticks of its rows, not row for row."""
     limit = min(ticks, truth.rows)  # a killed node's record ends at its last flush
     tick_i = ctrl.col("tick")
-    c_ticks = load_record(ctrl.base, mmap=True).data[:, tick_i] if ctrl.rows else np.zeros(0)
+    c_ticks = ctrl.record().data[:, tick_i] if ctrl.rows else np.zeros(0)
     rows = int(np.searchsorted(c_ticks, limit))  # the controller's rows whose tick the truth has
     gaps = rows > 0 and c_ticks[rows - 1] != rows - 1
-    truth_rows = load_record(truth.base, mmap=True).data if gaps else None
+    truth_rows = truth.record().data if gaps else None
     axes = {}
     for col in ctrl.groups.get("references", ()):
         axis = col[: -len("_ref")] if col.endswith("_ref") else None
@@ -195,13 +210,17 @@ def _faults(run_dir: Path) -> list[dict[str, Any]]:
 
 
 def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_hash: str = "",
-              verdict: tuple[int, str] | None = None) -> dict[str, Any]:
+              verdict: tuple[int, str] | None = None,
+              records: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
     """Compute the summary of ``run_dir`` and write it as ``summary.json``.
 
     ``verdict`` (exit code, reason) is the supervisor's, when it knows more than the nodes wrote
-    (a node killed by a signal writes nothing).
+    (a node killed by a signal writes nothing). ``records``: the rows of records held in memory
+    (by name, with their headers in ``run_dir``: ``Outcome.records``), read instead of files.
     """
-    plant, ctrl = _header(run_dir, "plant"), _header(run_dir, "controller")
+    held = records or {}
+    plant, ctrl = _header(run_dir, "plant", held.get("plant")), _header(run_dir, "controller",
+                                                                          held.get("controller"))
     nodes = {r: n for r in ("plant", "controller", "offline") if (n := _node(run_dir, r)) is not None}
     ticks = min((n["ticks"] for n in nodes.values()), default=0)
     wall = max((n["wall_s"] for n in nodes.values()), default=0.0)

@@ -437,8 +437,8 @@ class Pairing:
     their chains (:func:`hil_bridge.run.cores.simulate` then steps the cores from Python)."""
     lanes: Callable[[Sequence[tuple[Any, Any]]], Sequence[Any] | None] | None = None
     """Many offline runs at once (a sweep's points): for fresh (plant core, controller core)
-    pairs, each run's loop, already flown (its ``run`` hands over the rows), or None if it cannot
-    fly them all (:func:`hil_bridge.run.cores.simulate_many`)."""
+    pairs, each run's loop (run on threads, so one that flies outside the GIL overlaps the
+    others' Python), or None if it cannot fly them all (:func:`hil_bridge.run.cores.simulate_many`)."""
 
 
 P = TypeVar("P")

@@ -18,7 +18,7 @@ from array import array
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -104,19 +104,25 @@ def controller_layout(law: Any) -> RecordLayout:
 class Recorder:
     """Rows buffered in memory and written to ``NAME.f64`` at least every
     :data:`FLUSH_INTERVAL_S`; with ``flush_bytes`` also whenever that many bytes are waiting, so
-    that no single row's write takes long (a real-time node: see :data:`REALTIME_FLUSH_BYTES`)."""
+    that no single row's write takes long (a real-time node: see :data:`REALTIME_FLUSH_BYTES`).
+
+    With ``in_memory`` the header is written but the rows stay here (:meth:`data`) and no
+    ``NAME.f64`` is made: for a run whose records would be removed once summarised (a sweep's).
+    Its blocks are kept as given, not copied: a caller that writes one must not change it."""
 
     def __init__(self, base: Path, columns: SignalTable, timing: Sequence[str] = (),
-                 meta: dict[str, Any] | None = None, flush_bytes: int = 0) -> None:
+                 meta: dict[str, Any] | None = None, flush_bytes: int = 0, in_memory: bool = False) -> None:
         self.base, self.columns, self.n = base, columns, len(columns)
         self.flush_bytes = flush_bytes
         """Flush once this many bytes are buffered (bytes; 0: only every FLUSH_INTERVAL_S)."""
-        self._flush_values = flush_bytes // 8 if flush_bytes > 0 else 1 << 62
+        self._flush_values = flush_bytes // 8 if flush_bytes > 0 and not in_memory else 1 << 62
         base.parent.mkdir(parents=True, exist_ok=True)
         header = {"columns": list(columns.names), "units": list(columns.units),
                   "timing": list(timing), "dtype": "<f8", **(meta or {})}
         base.with_suffix(".json").write_text(json.dumps(header, indent=1) + "\n")
-        self._file = open(base.with_suffix(".f64"), "wb")
+        self._file: BinaryIO | None = None if in_memory else open(base.with_suffix(".f64"), "wb")
+        self._blocks: list[np.ndarray] = []
+        """In memory: the rows so far, block by block."""
         self._rows = array("d")
         self.rows = 0
         self._next_flush = time.monotonic() + FLUSH_INTERVAL_S
@@ -127,26 +133,46 @@ class Recorder:
             raise ValueError(f"{self.base.name}: row of {len(row)} values, expected {self.n}")
         self._rows.extend(row)
         self.rows += 1
-        if len(self._rows) >= self._flush_values or time.monotonic() >= self._next_flush:
+        if self._file is not None and (len(self._rows) >= self._flush_values
+                                       or time.monotonic() >= self._next_flush):
             self.flush()
 
     def write_block(self, rows: np.ndarray) -> None:
         """Append rows at once (a 2-D array, one column per record column)."""
         if rows.ndim != 2 or rows.shape[1] != self.n:
             raise ValueError(f"{self.base.name}: block of shape {rows.shape}, expected (rows, {self.n})")
+        if self._file is None:
+            self.flush()  # rows written one by one before this block
+            self._blocks.append(np.asarray(rows, dtype="<f8"))
+            self.rows += len(rows)
+            return
         self._rows.frombytes(np.ascontiguousarray(rows, dtype="<f8").tobytes())
         self.rows += len(rows)
         if time.monotonic() >= self._next_flush:
             self.flush()
 
     def flush(self) -> None:
+        if self._file is None:
+            if self._rows:
+                self._blocks.append(np.frombuffer(self._rows, dtype="<f8").reshape(-1, self.n))
+                self._rows = array("d")
+            return
         self._rows.tofile(self._file)
         self._file.flush()
         self._rows = array("d")
         self._next_flush = time.monotonic() + FLUSH_INTERVAL_S
 
+    def data(self) -> np.ndarray:
+        """In memory: every row so far, (rows, columns), as ``NAME.f64`` would hold them."""
+        self.flush()
+        if not self._blocks:
+            return np.zeros((0, self.n))
+        if len(self._blocks) > 1:
+            self._blocks = [np.concatenate(self._blocks)]
+        return self._blocks[0]
+
     def close(self) -> None:
-        if not self._file.closed:
+        if self._file is not None and not self._file.closed:
             self.flush()
             os.fsync(self._file.fileno())
             self._file.close()

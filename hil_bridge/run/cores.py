@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -255,6 +255,9 @@ class Outcome:
     wall_s: float = 0.0
     frames: dict[str, int] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    records: dict[str, np.ndarray] = field(default_factory=dict)
+    """The rows of the records held in memory (by record name: ``plant``, ``controller``), when
+    they were not written (:func:`simulate_many` with ``write_records`` False); not in the file."""
 
     def completed(self) -> None:
         self.code, self.reason = int(Exit.OK), "completed"
@@ -283,10 +286,18 @@ def simulate(cfg: Config, out_dir: Path,
     return _simulate(cfg, out_dir, PlantCore(cfg), ControllerCore(cfg), None, changes)
 
 
-def simulate_many(cfgs: Sequence[Config], out_dirs: Sequence[Path]) -> list[Outcome] | None:
-    """The offline runs of ``cfgs`` (into ``out_dirs``) flown at once by the compiled loops a
-    pairing registers for their plant and law (``Pairing.lanes``), each recorded as
-    :func:`simulate` records it; None (nothing run) where the pairing cannot fly them all."""
+R = TypeVar("R")
+
+
+def simulate_many(cfgs: Sequence[Config], out_dirs: Sequence[Path], write_records: bool = True,
+                  then: Callable[[int, Outcome], R] | None = None) -> list[R] | None:
+    """The offline runs of ``cfgs`` (into ``out_dirs``) flown by the compiled loops a pairing
+    registers for their plant and law (``Pairing.lanes``), on threads (one per CPU), each
+    recorded as :func:`simulate` records it; None (nothing run) where the pairing cannot fly
+    them all. Without ``write_records`` the records' headers are written but their rows are
+    left in memory (``Outcome.records``), for a caller that summarises them and would remove
+    them. ``then(i, outcome)`` is called on the run's thread as it ends (a summary, a row), and
+    its results are returned; without it, the outcomes."""
     first = cfgs[0]
     fused = registry.pairing(first.plant.cls, first.controller.cls)
     if fused is None or fused.lanes is None or os.environ.get("HIL_PYTHON_LOOP") == "1":
@@ -295,18 +306,25 @@ def simulate_many(cfgs: Sequence[Config], out_dirs: Sequence[Path]) -> list[Outc
     loops = fused.lanes(cores)
     if loops is None:
         return None
+
+    def one(i: int) -> Any:
+        out = _simulate(cfgs[i], out_dirs[i], *cores[i], loops[i], in_memory=not write_records)
+        return out if then is None else then(i, out)
+
     from concurrent.futures import ThreadPoolExecutor
-    with ThreadPoolExecutor(len(os.sched_getaffinity(0))) as pool:  # the writes wait on the disk
-        return list(pool.map(_simulate, cfgs, out_dirs, *zip(*cores), loops))
+    with ThreadPoolExecutor(len(os.sched_getaffinity(0))) as pool:  # the flights let go of the GIL
+        return list(pool.map(one, range(len(cfgs))))
 
 
 def _simulate(cfg: Config, out_dir: Path, plant: PlantCore, ctrl: ControllerCore,
-              loop: Loop | None, changes: dict[int, list[tuple[str, float]]] | None = None) -> Outcome:
+              loop: Loop | None, changes: dict[int, list[tuple[str, float]]] | None = None,
+              in_memory: bool = False) -> Outcome:
     """:func:`simulate` with its cores made, and its loop (None: :func:`offline_loop`'s, or the
-    Python loop with ``changes``)."""
+    Python loop with ``changes``); ``in_memory``: the records' rows into ``Outcome.records``."""
     model = plant.model
-    prec = Recorder(out_dir / "plant", plant.columns, PLANT_TIMING, plant.groups)
-    crec = Recorder(out_dir / "controller", ctrl.columns, CONTROLLER_TIMING, ctrl.groups)
+    prec = Recorder(out_dir / "plant", plant.columns, PLANT_TIMING, plant.groups, in_memory=in_memory)
+    crec = Recorder(out_dir / "controller", ctrl.columns, CONTROLLER_TIMING, ctrl.groups,
+                    in_memory=in_memory)
     out = Outcome("offline")
     events = EventLog(out_dir / "events.jsonl", "offline")
     if loop is None:
@@ -340,6 +358,8 @@ def _simulate(cfg: Config, out_dir: Path, plant: PlantCore, ctrl: ControllerCore
         out.wall_s = time.perf_counter() - start
         prec.close()
         crec.close()
+        if in_memory:
+            out.records = {"plant": prec.data(), "controller": crec.data()}
         out.write(out_dir)
     return out
 

@@ -18,7 +18,6 @@ import itertools
 import json
 import math
 import multiprocessing
-import os
 import shutil
 import signal
 import sys
@@ -35,7 +34,7 @@ from hil_bridge import config
 from hil_bridge.analysis.summary import summarize
 from hil_bridge.core.errors import ConfigError
 from hil_bridge.core.exits import Exit
-from hil_bridge.run.cores import ControllerCore, PlantCore, check_cores, simulate
+from hil_bridge.run.cores import ControllerCore, Outcome, PlantCore, check_cores, simulate
 
 SPEC_FILE = "sweep.json"
 ROWS_FILE = "sweep.csv"
@@ -234,7 +233,9 @@ memory until they are written)."""
 def run_batch(tasks: Sequence[Task]) -> list[dict[str, Any]] | None:
     """The rows of these offline tasks (points of one config) flown at once by a pairing's
     compiled loops (:func:`hil_bridge.run.cores.simulate_many`): the same records, so the same
-    rows, as :func:`run_task` one by one; None, with nothing run, where the pairing cannot."""
+    rows, as :func:`run_task` one by one; None, with nothing run, where the pairing cannot.
+    Records that are not kept are summarised from memory, never written (the folders end the
+    same: :func:`task_row` would remove them)."""
     from hil_bridge.run.cores import simulate_many
     from hil_bridge.run.launcher import write_config
     try:
@@ -244,17 +245,16 @@ def run_batch(tasks: Sequence[Task]) -> list[dict[str, Any]] | None:
     dirs = [_fresh(t) for t in tasks]
     for cfg, d in zip(cfgs, dirs):
         write_config(cfg, d)
-    if simulate_many(cfgs, dirs) is None:
-        return None
-    def row(t: Task, c: config.Config, d: Path) -> dict[str, Any]:
+
+    def row(i: int, o: Outcome) -> dict[str, Any]:
+        t, c, d = tasks[i], cfgs[i], dirs[i]
         try:
-            return task_row(t, d, summarize(d, "offline", c.run.control_rate_hz, c.run.name, c.hash))
+            return task_row(t, d, summarize(d, "offline", c.run.control_rate_hz, c.run.name, c.hash,
+                                            records=o.records or None))
         except Exception as exc:
             return failed_row(t, exc)
 
-    from concurrent.futures import ThreadPoolExecutor
-    with ThreadPoolExecutor(len(os.sched_getaffinity(0))) as pool:  # reading records waits on the disk
-        return list(pool.map(row, tasks, cfgs, dirs))
+    return simulate_many(cfgs, dirs, write_records=any(t.keep_records for t in tasks), then=row)
 
 
 def _ignore_sigint() -> None:
