@@ -78,11 +78,12 @@ def plant_class(run_dir: Path) -> type | None:
 
 
 def _plant_analysis(run_dir: Path, plant: _Header | None, ctrl: _Header | None,
-                    ticks: int) -> dict[str, Any]:
+                    ticks: int, cls: type | None = None) -> dict[str, Any]:
     """A plant's own summary sections (the optional :class:`~hil_bridge.core.protocols.Summarizes`),
-    given the records mapped read-only, not read into memory."""
+    given the records mapped read-only, not read into memory; ``cls``: the plant class, if known
+    (else read from the folder's config)."""
     from hil_bridge.core.protocols import Summarizes, hook
-    summarizes = hook(plant_class(run_dir), Summarizes)
+    summarizes = hook(cls or plant_class(run_dir), Summarizes)
     if summarizes is None or plant is None or ticks < 2:
         return {}
     import tomllib
@@ -211,12 +212,15 @@ def _faults(run_dir: Path) -> list[dict[str, Any]]:
 
 def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_hash: str = "",
               verdict: tuple[int, str] | None = None,
-              records: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
+              records: Mapping[str, np.ndarray] | None = None,
+              plant_cls: type | None = None) -> dict[str, Any]:
     """Compute the summary of ``run_dir`` and write it as ``summary.json``.
 
     ``verdict`` (exit code, reason) is the supervisor's, when it knows more than the nodes wrote
     (a node killed by a signal writes nothing). ``records``: the rows of records held in memory
     (by name, with their headers in ``run_dir``: ``Outcome.records``), read instead of files.
+    ``plant_cls``: the run's plant class (``cfg.plant.cls``), when the caller has it: otherwise
+    it is read from the folder's ``config.toml`` (a TOML parse: a few ms a run).
     """
     held = records or {}
     plant, ctrl = _header(run_dir, "plant", held.get("plant")), _header(run_dir, "controller",
@@ -232,7 +236,7 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
     }
     if ctrl is not None and ticks > 1:
         out["metrics"], out["commands"] = _tracking(ctrl, plant if plant is not None else ctrl, ticks)
-    analysis = _plant_analysis(run_dir, plant, ctrl, ticks)
+    analysis = _plant_analysis(run_dir, plant, ctrl, ticks, plant_cls)
     if analysis:
         out.update(analysis)
     if plant is not None and ticks > 0 and mode != "offline":

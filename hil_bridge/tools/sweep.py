@@ -141,10 +141,18 @@ def point_config(path: str, overrides: Sequence[str], bench: str | None,
                  point: Sequence[tuple[str, Any]]) -> config.Config:
     """The configuration of one point: ``path`` with ``overrides``, ``bench``'s sections, then
     ``point``'s values (after the bench, so a swept link value is not replaced by the bench's)."""
+    return at_point(base_config(path, overrides, bench), point)
+
+
+def base_config(path: str, overrides: Sequence[str], bench: str | None) -> config.Config:
+    """``path`` with ``overrides`` and ``bench``'s sections: what every point of it starts from."""
     from hil_bridge.tools.table import with_bench
     cfg = config.load(path, overrides)
-    if bench:
-        cfg = with_bench(cfg, Path(bench))
+    return with_bench(cfg, Path(bench)) if bench else cfg
+
+
+def at_point(cfg: config.Config, point: Sequence[tuple[str, Any]]) -> config.Config:
+    """``cfg`` (:func:`base_config`, not changed) with ``point``'s values."""
     if not point:
         return cfg
     tree = copy.deepcopy(dict(cfg.resolved))
@@ -231,15 +239,17 @@ memory until they are written)."""
 
 
 def run_batch(tasks: Sequence[Task]) -> list[dict[str, Any]] | None:
-    """The rows of these offline tasks (points of one config) flown at once by a pairing's
-    compiled loops (:func:`hil_bridge.run.cores.simulate_many`): the same records, so the same
-    rows, as :func:`run_task` one by one; None, with nothing run, where the pairing cannot.
+    """The rows of these offline tasks (points of one config, overrides and bench) flown at once
+    by a pairing's compiled loops (:func:`hil_bridge.run.cores.simulate_many`): the same records,
+    so the same rows, as :func:`run_task` one by one; None, with nothing run, where the pairing
+    cannot.
     Records that are not kept are summarised from memory, never written (the folders end the
     same: :func:`task_row` would remove them)."""
     from hil_bridge.run.cores import simulate_many
     from hil_bridge.run.launcher import write_config
     try:
-        cfgs = [point_config(t.config, t.overrides, t.bench, t.point) for t in tasks]
+        base = base_config(tasks[0].config, tasks[0].overrides, tasks[0].bench)  # the same for all
+        cfgs = [at_point(base, t.point) for t in tasks]
     except Exception:
         return None  # a point that does not load: reported by run_task, one by one
     dirs = [_fresh(t) for t in tasks]
@@ -250,7 +260,7 @@ def run_batch(tasks: Sequence[Task]) -> list[dict[str, Any]] | None:
         t, c, d = tasks[i], cfgs[i], dirs[i]
         try:
             return task_row(t, d, summarize(d, "offline", c.run.control_rate_hz, c.run.name, c.hash,
-                                            records=o.records or None))
+                                            records=o.records or None, plant_cls=c.plant.cls))
         except Exception as exc:
             return failed_row(t, exc)
 
