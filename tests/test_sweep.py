@@ -157,6 +157,33 @@ def test_points_flown_at_once_write_their_records_only_when_kept(
         assert (tmp_path / out / "sweep.csv").read_text() == (tmp_path / "python" / "sweep.csv").read_text()
 
 
+def test_a_point_the_compiled_loops_cannot_fly_sends_the_batch_to_the_pool(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The points of a batch start flying as they are made; one the pairing cannot fly (here the
+    second: duplication) ends the batch, the runs started before it are dropped, and every
+    point runs over the pool instead, with the Python loop's rows and files."""
+    args = ["sweep", str(QUAD), "--grid", "link.up.duplicate=0.0,0.1,0.0", "--set", "run.duration_s=0.3",
+            "--plot", "metrics.z.itae"]
+    batches: list[object] = []
+    real = sw.run_batch
+
+    def counted(tasks: Any) -> Any:
+        rows = real(tasks)
+        batches.append(rows)
+        return rows
+
+    monkeypatch.setattr(sw, "run_batch", counted)
+    assert cli.main([*args, "--workers", "2", "--out", str(tmp_path / "batch")]) == 0
+    assert batches == [None]
+    monkeypatch.setenv("HIL_PYTHON_LOOP", "1")
+    assert cli.main([*args, "--workers", "1", "--out", str(tmp_path / "python")]) == 0
+    for out in ("batch", "python"):
+        assert [sorted(f.name for f in d.iterdir()) for d in sorted((tmp_path / out / "runs").iterdir())] \
+            == [["config.toml", "controller.json", "offline.node.json", "plant.json", "summary.json"]] * 3
+    assert (tmp_path / "batch" / "sweep.csv").read_text() == (tmp_path / "python" / "sweep.csv").read_text()
+    assert len(set(r["chains.up.duplicated"] for r in rows_of(tmp_path / "python"))) == 2
+
+
 def test_a_swept_link_value_wins_over_the_bench_and_hil_rows_equal_offline_rows(tmp_path: Path) -> None:
     args = ["sweep", str(QUAD), "--grid", "link.up.delay_s=0.004", "--with-bench", str(BENCH),
             "--set", "run.duration_s=0.5", "--plot", "metrics.z.itae"]

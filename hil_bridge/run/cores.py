@@ -8,13 +8,14 @@ the cores: configure -> handshake -> loop(receive, step, send, record) -> termin
 from __future__ import annotations
 
 import gc
+import itertools
 import json
 import os
 import signal
 import sys
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -289,31 +290,44 @@ def simulate(cfg: Config, out_dir: Path,
 R = TypeVar("R")
 
 
-def simulate_many(cfgs: Sequence[Config], out_dirs: Sequence[Path], write_records: bool = True,
+def simulate_many(runs: Iterable[tuple[Config, Path]], write_records: bool = True,
                   then: Callable[[int, Outcome], R] | None = None) -> list[R] | None:
-    """The offline runs of ``cfgs`` (into ``out_dirs``) flown by the compiled loops a pairing
+    """The offline runs of ``runs`` (config, folder) flown by the compiled loops a pairing
     registers for their plant and law (``Pairing.lanes``), on threads (one per CPU), each
-    recorded as :func:`simulate` records it; None (nothing run) where the pairing cannot fly
-    them all. Without ``write_records`` the records' headers are written but their rows are
-    left in memory (``Outcome.records``), for a caller that summarises them and would remove
-    them. ``then(i, outcome)`` is called on the run's thread as it ends (a summary, a row), and
-    its results are returned; without it, the outcomes."""
-    first = cfgs[0]
-    fused = registry.pairing(first.plant.cls, first.controller.cls)
+    recorded as :func:`simulate` records it. ``runs`` is taken one at a time: a run starts on a
+    thread once its cores and loop are made, and its flight (outside the GIL) goes on while the
+    next one is taken and made here. None where the pairing cannot fly one of them: the runs
+    started before it finish and are dropped (the caller runs them all its own way).
+
+    Without ``write_records`` the records' headers are written but their rows are left in
+    memory (``Outcome.records``), for a caller that summarises them and would remove them.
+    ``then(i, outcome)`` is called on the run's thread as it ends (a summary, a row), and its
+    results are returned in the order of ``runs``; without it, the outcomes."""
+    todo = iter(runs)
+    first = next(todo, None)
+    if first is None:
+        return []
+    fused = registry.pairing(first[0].plant.cls, first[0].controller.cls)
     if fused is None or fused.lanes is None or os.environ.get("HIL_PYTHON_LOOP") == "1":
         return None
-    cores = [(PlantCore(c), ControllerCore(c)) for c in cfgs]
-    loops = fused.lanes(cores)
-    if loops is None:
-        return None
+    lanes = fused.lanes
 
-    def one(i: int) -> Any:
-        out = _simulate(cfgs[i], out_dirs[i], *cores[i], loops[i], in_memory=not write_records)
+    def one(i: int, cfg: Config, out_dir: Path, plant: PlantCore, ctrl: ControllerCore, loop: Loop) -> Any:
+        out = _simulate(cfg, out_dir, plant, ctrl, loop, in_memory=not write_records)
         return out if then is None else then(i, out)
 
-    from concurrent.futures import ThreadPoolExecutor
-    with ThreadPoolExecutor(len(os.sched_getaffinity(0))) as pool:  # the flights let go of the GIL
-        return list(pool.map(one, range(len(cfgs))))
+    from concurrent.futures import Future, ThreadPoolExecutor
+    with ThreadPoolExecutor(len(os.sched_getaffinity(0))) as pool:
+        started: list[Future[Any]] = []
+        for i, (cfg, out_dir) in enumerate(itertools.chain([first], todo)):
+            cores = (PlantCore(cfg), ControllerCore(cfg))
+            loops = lanes([cores])
+            if loops is None:
+                for run in started:
+                    run.cancel()
+                return None
+            started.append(pool.submit(one, i, cfg, out_dir, *cores, loops[0]))
+        return [run.result() for run in started]
 
 
 def _simulate(cfg: Config, out_dir: Path, plant: PlantCore, ctrl: ControllerCore,

@@ -241,20 +241,31 @@ memory until they are written)."""
 def run_batch(tasks: Sequence[Task]) -> list[dict[str, Any]] | None:
     """The rows of these offline tasks (points of one config, overrides and bench) flown at once
     by a pairing's compiled loops (:func:`hil_bridge.run.cores.simulate_many`): the same records,
-    so the same rows, as :func:`run_task` one by one; None, with nothing run, where the pairing
-    cannot.
-    Records that are not kept are summarised from memory, never written (the folders end the
-    same: :func:`task_row` would remove them)."""
+    so the same rows, as :func:`run_task` one by one; None where the pairing cannot fly them
+    all, or a point does not load (:func:`run_task` then runs each again, in a fresh folder).
+    Each point's config is made as the points before it fly. Records that are not kept are
+    summarised from memory, never written (the folders end the same: :func:`task_row` would
+    remove them)."""
     from hil_bridge.run.cores import simulate_many
     from hil_bridge.run.launcher import write_config
-    try:
-        base = base_config(tasks[0].config, tasks[0].overrides, tasks[0].bench)  # the same for all
-        cfgs = [at_point(base, t.point) for t in tasks]
-    except Exception:
-        return None  # a point that does not load: reported by run_task, one by one
-    dirs = [_fresh(t) for t in tasks]
-    for cfg, d in zip(cfgs, dirs):
-        write_config(cfg, d)
+    cfgs: list[config.Config] = []
+    dirs: list[Path] = []
+
+    def points() -> Iterator[tuple[config.Config, Path]]:
+        try:
+            base = base_config(tasks[0].config, tasks[0].overrides, tasks[0].bench)  # the same for all
+        except Exception as exc:
+            raise _Unloadable from exc
+        for t in tasks:
+            try:
+                cfg = at_point(base, t.point)
+            except Exception as exc:
+                raise _Unloadable from exc
+            run_dir = _fresh(t)
+            write_config(cfg, run_dir)
+            cfgs.append(cfg)
+            dirs.append(run_dir)
+            yield cfg, run_dir
 
     def row(i: int, o: Outcome) -> dict[str, Any]:
         t, c, d = tasks[i], cfgs[i], dirs[i]
@@ -264,7 +275,14 @@ def run_batch(tasks: Sequence[Task]) -> list[dict[str, Any]] | None:
         except Exception as exc:
             return failed_row(t, exc)
 
-    return simulate_many(cfgs, dirs, write_records=any(t.keep_records for t in tasks), then=row)
+    try:
+        return simulate_many(points(), write_records=any(t.keep_records for t in tasks), then=row)
+    except _Unloadable:
+        return None  # a point that does not load: reported by run_task, one by one
+
+
+class _Unloadable(Exception):
+    """A point of :func:`run_batch` whose config does not load."""
 
 
 def _ignore_sigint() -> None:
