@@ -44,6 +44,7 @@ Fused compiled loops of one plant and one law are not a hook on either: they are
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -444,9 +445,11 @@ class Pairing:
 P = TypeVar("P")
 
 
+@functools.cache
 def members(protocol: type) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """(attributes, methods) of a protocol, its own and its protocol bases': read from the
-    class, so that the check and the documentation never disagree."""
+    class, so that the check and the documentation never disagree (once per protocol: every
+    config a sweep makes resolves its classes, and each check asks for a dozen protocols')."""
     attrs: list[str] = []
     methods: list[str] = []
     for base in reversed(protocol.__mro__):

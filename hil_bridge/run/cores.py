@@ -303,12 +303,14 @@ def simulate_many(runs: Iterable[tuple[Config, Path]], write_records: bool = Tru
     memory (``Outcome.records``), for a caller that summarises them and would remove them.
     ``then(i, outcome)`` is called on the run's thread as it ends (a summary, a row), and its
     results are returned in the order of ``runs``; without it, the outcomes."""
+    if os.environ.get("HIL_PYTHON_LOOP") == "1":
+        return None  # (before any run is taken)
     todo = iter(runs)
     first = next(todo, None)
     if first is None:
         return []
     fused = registry.pairing(first[0].plant.cls, first[0].controller.cls)
-    if fused is None or fused.lanes is None or os.environ.get("HIL_PYTHON_LOOP") == "1":
+    if fused is None or fused.lanes is None:
         return None
     lanes = fused.lanes
 
