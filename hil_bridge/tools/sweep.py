@@ -234,8 +234,7 @@ def failed_row(task: Task, exc: Exception) -> dict[str, Any]:
 
 
 BATCH_RUNS = 32
-"""Offline runs of one config flown in one compiled call at most (each holds its records in
-memory until they are written)."""
+"""Offline runs of one config given to one :func:`run_batch` at most."""
 
 
 def run_batch(tasks: Sequence[Task]) -> list[dict[str, Any]] | None:
@@ -310,8 +309,8 @@ class Runner:
     def run(self, tasks: Sequence[Task], on_row: Callable[[dict[str, Any]], None]) -> None:
         """Call ``on_row`` with each row as its run finishes. KeyboardInterrupt propagates (the
         rows already given to ``on_row`` are all that finished). With more than one worker,
-        offline points of one config are flown together in compiled calls on ``workers`` threads
-        where a pairing can (:func:`run_batch`); the others run over the pool."""
+        offline points of one config are flown by a pairing's compiled loops on threads here
+        where it can (:func:`run_batch`); the others run over the pool."""
         if self.batch and self.workers > 1 and len(tasks) > 1 and tasks[0].how == "offline":
             tasks = self._batched(tasks, on_row)
         if self.workers <= 1 or not tasks or tasks[0].how != "offline" or (len(tasks) == 1 and not self.pool):
