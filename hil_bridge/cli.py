@@ -289,9 +289,11 @@ def _serve(args: argparse.Namespace, prefix: str | None = None, view: dict[str, 
         print(f"hil {args.command}: --port: expected a TCP port (0 to 65535), got {args.port}",
               file=sys.stderr)
         return int(Exit.CONFIG)
+    from hil_bridge import config
     from hil_bridge.live.server import Hub, serve
     from hil_bridge.run.launcher import free_port
-    hub = Hub(prefix)
+    path = getattr(args, "config", None)
+    hub = Hub(prefix, list(config.load(path).panels) if path else None)  # its [live] panels
     hub.view = view
     serve(hub, args.port or free_port(), exit_with=getattr(args, "exit_with", None))
     return int(Exit.OK)
@@ -539,6 +541,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("prefix", metavar="ipc://PATH")
     p.add_argument("--exit-with", type=int, metavar="PID", help=argparse.SUPPRESS)  # hil run's launcher
     p.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--config", metavar="CONFIG", help="the nodes' config, for its [live] panels (default: "
+                   "the plant's own, without a live THD)")
     p.set_defaults(func=cmd_watch)
 
     p = sub.add_parser("view", help="open a finished run in the live view's page, with a time cursor")

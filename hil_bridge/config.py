@@ -49,6 +49,7 @@ from hil_bridge.core.records import controller_layout, plant_layout
 from hil_bridge.core.tables import build, build_parts, coerce, plain
 from hil_bridge.link.endpoints import endpoint_problem
 from hil_bridge.link.settings import LinkSection
+from hil_bridge.live.panels import PanelSpec, checked_panels, resolved_panels
 
 MAX_CONTROL_RATE_HZ = 1_000_000
 """A tick is at least one frame each way and one step of the law. The fastest bare exchange here,
@@ -212,6 +213,9 @@ class Config:
     """The whole configuration with every default filled in, as plain TOML-able values."""
     faults: tuple[Fault, ...] = ()
     """``[[faults]]``, each with its window in ticks (:mod:`hil_bridge.board.faults`)."""
+    panels: tuple[PanelSpec, ...] = ()
+    """The live view's panels: ``[[live.panels]]``, else the plant's defaults
+    (:mod:`hil_bridge.live.panels`)."""
 
     @property
     def substeps(self) -> int:
@@ -223,10 +227,11 @@ class Config:
 
     @property
     def resolved_shared(self) -> dict[str, Any]:
-        """The resolved configuration less the keys local to one machine (:data:`LOCAL_KEYS`)."""
+        """The resolved configuration less the keys local to one machine (:data:`LOCAL_KEYS`) and
+        the live view's panels (what a page shows changes nothing in the run)."""
         return {s: ({k: v for k, v in t.items() if f"{s}.{k}" not in LOCAL_KEYS}
                     if isinstance(t, Mapping) else t)  # (``faults`` is a list of tables)
-                for s, t in self.resolved.items()}
+                for s, t in self.resolved.items() if s != "live"}
 
     @property
     def hash(self) -> str:
@@ -243,7 +248,8 @@ def _section(raw: Mapping[str, Any], name: str, src: str) -> dict[str, Any]:
 
 def from_dict(raw: Mapping[str, Any], src: str) -> Config:
     """A checked :class:`Config` from a parsed TOML document."""
-    sections = ("run", "link", "plant", "controller", "board", "measure", "command", "tune", "faults")
+    sections = ("run", "link", "plant", "controller", "board", "measure", "command", "tune", "faults",
+                "live")
     for key in raw:
         if key not in sections:
             raise ConfigError(src, key, f"unknown section (expected one of {', '.join(sections)})")
@@ -375,8 +381,14 @@ def from_dict(raw: Mapping[str, Any], src: str) -> Config:
     _check_faults(faults, plant_cls, link.transport, src)
     if faults:
         resolved["faults"] = [f.describe() for f in faults]  # (the window as given: unset keys left out)
+    layouts = {"plant": plant_layout(plant_cls), "controller": controller_layout(law_cls)}
+    panels = checked_panels(raw.get("live"), {r: lay.columns.names for r, lay in layouts.items()},
+                            {r: lay.meta["groups"] for r, lay in layouts.items()}, resolved,
+                            run.control_rate_hz, src)
+    if "live" in raw:
+        resolved["live"] = resolved_panels(panels)
     return Config(src, run, link, plant, controller, board, profile, measure, command, warnings, tune,
-                  resolved, faults)
+                  resolved, faults, tuple(panels))
 
 
 def _check_faults(faults: tuple[Fault, ...], plant_cls: type[PlantModel], transport: str, src: str) -> None:

@@ -184,3 +184,65 @@ def test_every_default_meets_its_own_constraints() -> None:
         for f in dataclasses.fields(cls):
             if f.default is not dataclasses.MISSING and f.metadata:
                 check(f.default, f.metadata, f"{cls.__name__}.{f.name}", "(defaults)")
+
+
+PANEL = '[[live.panels]]\ntitle = "height"\nsignals = ["plant.z", "controller.z_ref"]\n'
+LIVE_EDITS = {
+    # case: ([[live.panels]] tables appended to quadrotor-pid.toml, the key named, what is expected)
+    "unknown_signal": ('[[live.panels]]\ntitle = "t"\nsignals = ["plant.z", "plant.zz"]\n',
+                       "live.panels[0].signals[1]", "unknown signal 'plant.zz'"),
+    "unknown_role": ('[[live.panels]]\ntitle = "t"\nsignals = ["board.z"]\n', "live.panels[0].signals[0]",
+                     "ROLE plant or controller"),
+    "unknown_group": ('[[live.panels]]\ntitle = "t"\nsignals = ["plant.*stat"]\n',
+                      "live.panels[0].signals[0]", "*state"),
+    "empty_panel": (PANEL + '[[live.panels]]\ntitle = "nothing"\nsignals = []\n', "live.panels[1].signals",
+                    "at least one signal"),
+    "no_signals": ('[[live.panels]]\ntitle = "t"\n', "live.panels[0].signals", "missing value"),
+    "signals_not_a_list": ('[[live.panels]]\ntitle = "t"\nsignals = "plant.z"\n', "live.panels[0].signals",
+                           "a list of strings"),
+    "title_not_a_string": ('[[live.panels]]\ntitle = 3\nsignals = ["plant.z"]\n', "live.panels[0].title",
+                           "a string"),
+    "unknown_kind": (PANEL + 'kind = "pie"\n', "live.panels[0].kind", "lines, xy, thd"),
+    "unknown_key": (PANEL + "colour = 1\n", "live.panels[0].colour", "unknown key"),
+    "xy_needs_pairs": (PANEL.replace('"controller.z_ref"]', '"plant.x", "plant.y"]') + 'kind = "xy"\n',
+                       "live.panels[0].signals", "pairs (x, y)"),
+    "thd_needs_a_fundamental": (PANEL.replace('"controller.z_ref"', '"plant.x"') + 'kind = "thd"\n',
+                                "live.panels[0].fundamental_hz",
+                                "no plant.source.frequency_hz"),
+    "thd_of_one_node": (PANEL + 'kind = "thd"\nfundamental_hz = 5.0\n', "live.panels[0].signals[1]",
+                        "signals of one node"),
+    "no_panels": ("[live]\npanels = []\n", "live.panels", "one or more [[live.panels]]"),
+    "unknown_live_key": ("[live]\npanel = 1\n", "live.panel", "unknown key"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(LIVE_EDITS))
+def test_a_wrong_live_panel_is_refused_naming_its_key(tmp_path: Path, case: str) -> None:
+    text, key, fragment = LIVE_EDITS[case]
+    expect(write(tmp_path, QUAD.read_text() + "\n" + text), key, fragment)
+
+
+def test_hil_check_refuses_a_wrong_panel_with_exit_2(tmp_path: Path) -> None:
+    p = write(tmp_path, QUAD.read_text() + "\n" + LIVE_EDITS["unknown_signal"][0])
+    r = hil("check", str(p))
+    assert r.returncode == 2 and f"{p}: live.panels[0].signals[1]: expected" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_panels_come_from_the_config_else_from_the_plant_and_never_change_the_hash(tmp_path: Path) -> None:
+    sapf = config.load(CONFIGS / "sapf-sc.toml")  # no [live]: the filter's defaults, with its THD
+    thd = [p for p in sapf.panels if p.kind == "thd"]
+    assert [(p.signals, p.fundamental_hz, p.cycles, p.limit_pct) for p in thd] == [
+        (("plant.i_s", "plant.i_L"), 50.0, 10, 5.0)]
+    assert {"plant.v_s", "plant.i_s", "plant.i_L", "plant.Vc"} <= {s for p in sapf.panels for s in p.signals}
+    assert "live" not in sapf.resolved  # the defaults live in one place, not in each run's config
+    quad = config.load(QUAD)
+    assert {p.kind for p in quad.panels} == {"lines", "xy"}
+    mine = config.load(write(tmp_path, QUAD.read_text() + "\n" + PANEL))
+    assert [(p.title, p.signals) for p in mine.panels] == [("height", ("plant.z", "controller.z_ref"))]
+    assert mine.resolved["live"]["panels"][0]["signals"] == ["plant.z", "controller.z_ref"]
+    assert mine.hash == quad.hash  # what a page shows changes nothing in the run: it replays
+    import tomli_w
+    again = tmp_path / "resolved.toml"
+    again.write_text(tomli_w.dumps(dict(mine.resolved)))
+    assert config.load(again).panels == mine.panels

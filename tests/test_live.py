@@ -111,6 +111,86 @@ def test_the_node_refuses_and_counts_bad_requests_and_applies_a_good_one(prefix:
         tap.close("ended", "test", 0)
 
 
+def test_the_tap_sends_a_window_of_consecutive_rows_when_asked_and_refuses_a_bad_one(
+        prefix: str, tmp_path: Path) -> None:
+    meta = {"columns": ["tick", "t_s", "i_s", "i_L"]}
+    tap = NodeTap(prefix, "plant", meta, 5, EventLog(tmp_path / "events.jsonl", "plant"))
+    ctx = zmq.Context()
+    reader = ctx.socket(zmq.PULL)
+    reader.connect(tap_endpoints(prefix, "plant")[0])
+    push = ctx.socket(zmq.PUSH)
+    push.connect(tap_endpoints(prefix, "plant")[1])
+    try:
+        for bad in ({"op": "window", "columns": [4], "ticks": 10},
+                    {"op": "window", "columns": [2], "ticks": 0},
+                    {"op": "window", "columns": "i_s", "ticks": 10},
+                    {"op": "window", "columns": [2], "ticks": 10**6}):
+            push.send(msgpack.packb(bad))
+        push.send(msgpack.packb({"op": "window", "columns": [3, 2], "ticks": 23}))
+        calls, k = [], 0
+        while tap.counters["requests"] < 5 or tap._window is not None:  # the plant's loop: k ticks done
+            row = [float(k), k / 100.0, 10.0 * k, -float(k)]
+            k += 1
+            if k >= tap.next:
+                calls.append(k)
+                tap.after(k, row)
+            assert k < 100_000, tap.counters
+        assert tap.counters["refused_window"] == 4
+        got: dict[str, list[Any]] = {"rows": [], "window": []}
+        while reader.poll(200):
+            msg = msgpack.unpackb(reader.recv())
+            if msg["t"] in got:
+                got[msg["t"]].append(msg)
+        (window,) = got["window"]
+        import numpy as np
+        values = np.frombuffer(window["values"]).reshape(23, 3)
+        start = int(values[0, 0])
+        assert window["columns"] == ["i_L", "i_s"] and window["ticks"] == 23
+        assert values[:, 0].tolist() == list(range(start, start + 23))  # every tick, none left out
+        assert (values[:, 1] == -values[:, 0]).all() and (values[:, 2] == 10.0 * values[:, 0]).all()
+        # the decimated rows stay on their ticks (every 5th) while the window is gathered
+        assert all((r[0] + 1) % 5 == 0 for m in got["rows"] for r in m["rows"])
+        assert set(range(start + 1, start + 24)) <= set(calls)
+    finally:
+        ctx.destroy(linger=0)
+        tap.close("ended", "test", 0)
+
+
+def test_the_server_computes_the_thd_of_a_window_it_asked_for_and_drops_any_other() -> None:
+    import numpy as np
+
+    from hil_bridge.live.panels import PanelSpec
+    spec = PanelSpec("thd", ("plant.i_s",), kind="thd", fundamental_hz=50.0)
+    hub = Hub("ipc:///unused", [spec])
+    hub.meta = {"plant": {"columns": ["tick", "t_s", "i_s"], "rate_hz": 10_000}}
+    hub.state = {"plant": {"state": "running"}}
+    hub.pages = {object()}  # type: ignore[arg-type]  # a page is open
+    role, req = hub.thd_request(100.0) or ("", {})
+    assert (role, req) == ("plant", {"op": "window", "columns": [2], "ticks": 2000})  # 10 cycles at 10 kHz
+    assert hub.thd_request(100.1) is None  # one at a time
+    ticks = np.arange(500, 2500, dtype=float)
+    w = 2 * np.pi * 50.0 * ticks / 10_000
+    i_s = 10 * np.sin(w) + 1.0 * np.sin(3 * w + 0.3) + 0.5 * np.sin(5 * w)  # THD sqrt(0.1^2 + 0.05^2)
+
+    def window(t: np.ndarray, x: np.ndarray, **fields: Any) -> dict[str, Any]:
+        return {"t": "window", "role": "plant", "columns": ["i_s"], "ticks": len(t),
+                "values": np.column_stack([t, x]).tobytes(), **fields}
+
+    gapped = ticks.copy()
+    gapped[1000:] += 1
+    for bad in (window(ticks[:-1], i_s[:-1]), window(gapped, i_s), window(ticks, i_s, columns=["i_L"]),
+                window(ticks, i_s) | {"values": b"short"},
+                window(ticks, np.where(ticks == 900, np.nan, i_s))):
+        hub.take("plant", bad)
+    assert hub.counters["malformed"] == 5 and not hub.thd
+    hub.take("plant", window(ticks, i_s))
+    (entry,) = hub.thd
+    assert entry["values"]["plant.i_s"] == pytest.approx(100 * np.hypot(0.1, 0.05), rel=1e-9)
+    assert (entry["from_tick"], entry["tick"], entry["t_s"]) == (500, 2499, 0.25)
+    hub.take("plant", window(ticks, i_s))  # not asked for any more: dropped
+    assert hub.counters["malformed"] == 6 and len(hub.thd) == 1 and hub.pending == [entry]
+
+
 def hub_with(mode: str = "lockstep") -> Hub:
     hub = Hub()
     hub.meta = {"controller": {"tunables": [vars(t) for t in Gains().tunables()]},
@@ -343,3 +423,97 @@ def test_a_finished_run_opens_with_a_time_cursor(browser: Any, procs: Processes,
         viewer.send_signal(signal.SIGINT)
         viewer.communicate(timeout=30)
 
+
+
+SAPF = QUAD.parent / "sapf-sc.toml"
+THD_TOLERANCE = 0.10
+"""How far (relative) the page's last live THD of i_s may be from the summary's, the THD over the
+run's last 10-cycle window. The two windows are different 10-cycle windows of the same steady
+state: the filter's THD changes between them only with what changes from one cycle to the next
+(the DC link's ripple, the PWM carrier's phase against the source). The summary's own steady
+windows of this run (after the first, which holds the gates' enabling) agree within 2 %
+(1.94 to 1.98 %); 10 % leaves room for that and still fails a wrong method, which is off by far
+more: a window of decimated rows cannot see harmonics at all, and a window that is not whole
+cycles leaks the fundamental into its neighbours."""
+
+
+def test_the_filter_page_shows_a_live_thd_that_agrees_with_the_summary(
+        browser: Any, procs: Processes, tmp_path: Path) -> None:
+    import numpy as np
+
+    from hil_bridge.analysis import power
+    from hil_bridge.core.records import load_record
+    run, port = tmp_path / "run", free_tcp_port()
+    launcher = procs.start("run", str(SAPF), "--live", str(port), "--out", str(run))
+    page = browser.new_page(viewport={"width": 1300, "height": 900})
+    try:
+        wait_for(lambda: _opens(page, port), 60, "the page to open")
+        page.wait_for_function("hil.charts.some(c => c.kind === 'thd')", timeout=120_000)
+        titles = " ".join(page.locator(".chart h3").all_inner_texts())
+        assert all(name in titles for name in ("v_s", "i_s", "i_L", "Vc", "THD")), titles
+        assert launcher.wait(300) == 0, launcher.communicate()
+        page.wait_for_function("hil.thd.some(e => e.from_tick >= 4000)", timeout=30_000)
+        last = page.evaluate("hil.thd[hil.thd.length - 1]")
+        page.wait_for_function(f"document.querySelector(\".thd-value[data-signal='plant.i_s'] b\")"
+                               f".textContent === {last['values']['plant.i_s']:.2f}.toFixed(2)")
+        page.screenshot(path=str(tmp_path / "thd.png"))
+    finally:
+        page.close()
+    summary = json.loads((run / "summary.json").read_text())["power"]
+    live = last["values"]["plant.i_s"]
+    assert last["from_tick"] >= 4000  # in steady state: after the summary's first window
+    assert live == pytest.approx(summary["thd_pct"], rel=THD_TOLERANCE)
+    assert last["values"]["plant.i_L"] == pytest.approx(summary["thd_other_pct"]["i_L"], rel=THD_TOLERANCE)
+    # the summary's code, on the record's rows of the same ticks: the same number
+    rec = load_record(run / "plant")
+    ticks = slice(last["from_tick"], last["tick"] + 1)
+    assert np.array_equal(rec["tick"][ticks], np.arange(last["from_tick"], last["tick"] + 1))
+    assert live == pytest.approx(power.thd_pct(power.harmonics(rec["i_s"][ticks], 20_000, 50.0)), rel=1e-12)
+
+    # the finished run: the THD strip holds the summary's own windows
+    port = free_tcp_port()
+    viewer = procs.start("view", str(run), "--port", str(port))
+    page = browser.new_page(viewport={"width": 1300, "height": 900})
+    try:
+        wait_for(lambda: _opens(page, port), 60, "the page to open")
+        page.wait_for_function("hil.charts.some(c => c.kind === 'thd')")
+        seen = page.evaluate("hil.thd.map(e => [e.t_s, e.values['plant.i_s']])")
+        assert [t for t, _ in seen] == pytest.approx([t for t, _ in summary["thd_series"]], rel=1e-12)
+        assert [v for _, v in seen] == pytest.approx([v for _, v in summary["thd_series"]], rel=1e-12)
+        assert page.inner_text(".thd-value[data-signal='plant.i_s'] b") == f"{summary['thd_pct']:.2f}"
+    finally:
+        page.close()
+        viewer.send_signal(signal.SIGINT)
+        viewer.communicate(timeout=30)
+
+
+def test_the_configs_panels_are_the_pages_live_and_for_a_finished_run(
+        browser: Any, procs: Processes, tmp_path: Path) -> None:
+    cfg = tmp_path / "quad.toml"
+    cfg.write_text(QUAD.read_text() + '\n[[live.panels]]\ntitle = "height against reference"\n'
+                   'signals = ["plant.z", "controller.z_ref"]\n\n[[live.panels]]\ntitle = "rotors"\n'
+                   'signals = ["plant.*inputs"]\n')
+    run, port = tmp_path / "run", free_tcp_port()
+    launcher = procs.start("run", str(cfg), "--set", "run.duration_s=2.0", "--live", str(port),
+                           "--out", str(run))
+    want = ["height against reference", "rotors"]
+    page = browser.new_page(viewport={"width": 1300, "height": 900})
+    try:
+        wait_for(lambda: _opens(page, port), 60, "the page to open")
+        page.wait_for_function("hil.charts.length > 0", timeout=120_000)
+        assert page.locator(".chart h3").all_inner_texts() == want
+        assert page.evaluate("hil.charts[1].u.series.length") == 1 + 4  # t, then the four rotors' inputs
+    finally:
+        page.close()
+    assert launcher.wait(300) == 0, launcher.communicate()
+    port = free_tcp_port()
+    viewer = procs.start("view", str(run), "--port", str(port))
+    page = browser.new_page(viewport={"width": 1300, "height": 900})
+    try:
+        wait_for(lambda: _opens(page, port), 60, "the page to open")
+        page.wait_for_function("hil.charts.length > 0")
+        assert page.locator(".chart h3").all_inner_texts() == want
+    finally:
+        page.close()
+        viewer.send_signal(signal.SIGINT)
+        viewer.communicate(timeout=30)

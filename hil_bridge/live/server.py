@@ -39,9 +39,10 @@ from starlette.routing import Mount, Route, WebSocketRoute
 from starlette.staticfiles import StaticFiles
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
+from hil_bridge.analysis import power
 from hil_bridge.core.protocols import Tunable
 from hil_bridge.core.records import load_record, read_events, records_in
-from hil_bridge.live.panels import panels_for
+from hil_bridge.live.panels import PanelSpec, checked_panels, default_panels, page_panels
 from hil_bridge.live.tap import TAP_HWM, tap_endpoints
 
 STATIC = Path(__file__).parent / "static"
@@ -58,6 +59,23 @@ PAGE_ROWS_PER_S = 200
 """Rows of each node a page gets per second of wall time at most: a lockstep run going 20 times
 faster than real time sends 2000 a second; the server passes every 2nd, 4th, ... row of the
 same ticks for both nodes (the stride a power of two, set once a second)."""
+THD_EVERY_S = 0.5
+"""How often (wall time) the server asks a node for a THD window while a page is open: the
+window's rows cost the node an append a tick while it gathers them, so not back to back."""
+THD_TIMEOUT_S = 10.0
+"""A window asked for and not received (dropped by a full tap, a node paused) is asked again."""
+THD_KEEP = 600
+"""THD values kept for a page that opens mid-run."""
+
+
+def thd_entry(panel: int, spec: PanelSpec, ticks: np.ndarray, values: dict[str, np.ndarray],
+              rate_hz: float) -> dict[str, Any]:
+    """The THD (%) of each signal over one window of whole cycles (``ticks``: its record ticks,
+    consecutive), by the summary's own code (:func:`hil_bridge.analysis.power.harmonics`)."""
+    return {"t": "thd", "panel": panel, "from_tick": int(ticks[0]), "tick": int(ticks[-1]),
+            "t_s": (float(ticks[-1]) + 1.0) / rate_hz,
+            "values": {name: power.thd_pct(power.harmonics(x, rate_hz, spec.fundamental_hz, spec.cycles))
+                       for name, x in values.items()}}
 
 
 def _finite_tree(value: dict[str, Any]) -> dict[str, Any]:
@@ -79,8 +97,16 @@ def _finite(value: Any) -> Any:
 class Hub:
     """What the pages share: each node's meta, state, counters and recent rows; the open pages."""
 
-    def __init__(self, prefix: str | None = None) -> None:
+    def __init__(self, prefix: str | None = None, panels: list[PanelSpec] | None = None) -> None:
         self.prefix = prefix
+        self.panels = panels
+        """The config's panels (``hil run --live``, ``hil watch --config``); None: the plant's
+        defaults, once a node has said which plant it is."""
+        self.thd: deque[dict[str, Any]] = deque(maxlen=THD_KEEP)
+        self._thd_asked: dict[int, float] = {}
+        """THD panel -> when its window was asked for (monotonic s), while it is awaited."""
+        self._thd_next = 0.0
+        self._thd_turn = 0
         self.meta: dict[str, dict[str, Any]] = {}
         self.state: dict[str, dict[str, Any]] = {}
         self.stats: dict[str, dict[str, Any]] = {}
@@ -88,7 +114,8 @@ class Hub:
         self.applied: list[dict[str, Any]] = []
         self.pages: set[WebSocket] = set()
         self.pending: list[dict[str, Any]] = []
-        self.counters = {"from_nodes": 0, "malformed": 0, "refused_requests": 0, "sent_requests": 0}
+        self.counters = {"from_nodes": 0, "malformed": 0, "refused_requests": 0, "sent_requests": 0,
+                         "thd_windows": 0}
         self.ctx = zmq.asyncio.Context()
         self.inbound: dict[str, zmq.asyncio.Socket] = {}
         self.outbound: dict[str, zmq.asyncio.Socket] = {}
@@ -146,7 +173,84 @@ class Hub:
             self.rows[role].extend([r[0], r] for r in msg["rows"])
         elif kind == "applied":
             self.applied.append(msg)
+        elif kind == "window":
+            self.window(role, msg)
+            return
         self.pending.append(msg)
+
+    # -- the live THD ---------------------------------------------------------------------
+    def page_panels(self) -> list[dict[str, Any]]:
+        if self.view is not None:
+            return list(self.view["panels"])
+        return page_panels(self._panels())
+
+    def _panels(self) -> list[PanelSpec]:
+        if self.panels is not None:
+            return self.panels
+        m = next(iter(self.meta.values()), {})
+        return default_panels(str(m.get("plant", "")), {"plant": {"model": m.get("plant", "")}},
+                              float(m.get("rate_hz") or 1))
+
+    def _thd_role(self, spec: PanelSpec) -> str:
+        return spec.signals[0].split(".")[0]
+
+    def thd_request(self, now: float) -> tuple[str, dict[str, Any]] | None:
+        """(node, request) for the next THD window to ask for now, or None: one panel at a time,
+        every :data:`THD_EVERY_S` while a page is open and the node runs."""
+        thd = [(i, p) for i, p in enumerate(self._panels()) if p.kind == "thd"]
+        if not thd or not self.pages or now < self._thd_next:
+            return None
+        self._thd_asked = {i: at for i, at in self._thd_asked.items() if now - at < THD_TIMEOUT_S}
+        if self._thd_asked:
+            return None
+        i, spec = thd[self._thd_turn % len(thd)]
+        self._thd_turn += 1
+        role = self._thd_role(spec)
+        meta = self.meta.get(role)
+        if meta is None or self.state.get(role, {}).get("state") not in ("running", "paused"):
+            return None
+        names = [s.split(".", 1)[1] for s in spec.signals if s.startswith(f"{role}.")]
+        columns = meta.get("columns", [])
+        if any(n not in columns for n in names):
+            return None
+        ticks, _ = power.window_samples(float(meta.get("rate_hz") or 1), spec.fundamental_hz, spec.cycles)
+        self._thd_asked[i], self._thd_next = now, now + THD_EVERY_S
+        return role, {"op": "window", "columns": [columns.index(n) for n in names], "ticks": ticks}
+
+    async def ask_thd(self) -> None:
+        while True:
+            await asyncio.sleep(0.1)
+            ask = self.thd_request(time.monotonic())
+            if ask is not None:
+                with contextlib.suppress(zmq.Again):
+                    await self.outbound[ask[0]].send(msgpack.packb(ask[1]), zmq.NOBLOCK)
+
+    def window(self, role: str, msg: dict[str, Any]) -> None:
+        """A node's window of consecutive rows: the THD of the panel that asked for it, to the
+        pages. A window that is not what was asked for, or not consecutive, is counted and dropped."""
+        meta = self.meta.get(role, {})
+        names, ticks, raw = msg.get("columns"), msg.get("ticks"), msg.get("values")
+        match = [i for i in self._thd_asked
+                 if self._thd_role(p := self._panels()[i]) == role
+                 and names == [s.split(".", 1)[1] for s in p.signals]]
+        if (not match or not isinstance(raw, bytes) or type(ticks) is not int or not isinstance(names, list)
+                or len(raw) != 8 * ticks * (len(names) + 1)):
+            self.counters["malformed"] += 1
+            return
+        rows = np.frombuffer(raw, dtype=np.float64).reshape(ticks, len(names) + 1)
+        rate = float(meta.get("rate_hz") or 1)
+        i = match[0]
+        spec = self._panels()[i]
+        if (power.window_samples(rate, spec.fundamental_hz, spec.cycles)[0] != ticks
+                or not np.all(np.diff(rows[:, 0]) == 1.0) or not np.all(np.isfinite(rows))):
+            self.counters["malformed"] += 1
+            return
+        del self._thd_asked[i]
+        entry = thd_entry(i, spec, rows[:, 0], {f"{role}.{n}": rows[:, j + 1] for j, n in enumerate(names)},
+                          rate)
+        self.counters["thd_windows"] += 1
+        self.thd.append(entry)
+        self.pending.append(entry)
 
     def _passes(self, role: str, tick: object) -> bool:
         """Whether a row (of ``tick``) goes to the pages (the same ticks of both nodes pass)."""
@@ -194,7 +298,7 @@ class Hub:
             return {"t": "hello", "mode": "view", **self.view}
         return _finite_tree({"t": "hello", "mode": "live", "meta": self.meta, "state": self.state,
                         "stats": self.stats, "rows": {r: list(v) for r, v in self.rows.items()},
-                        "applied": self.applied})
+                        "applied": self.applied, "thd": list(self.thd)})
 
     def problem(self, req: Any) -> tuple[str | None, str | None]:
         """(the node to send ``req`` to, None) or (None, why it is refused)."""
@@ -274,14 +378,28 @@ def load_view(run: Path) -> dict[str, Any]:
         if e.get("event") == "started" and e.get("source") in ROLES:
             meta.get(e["source"], {}).update(mode=e.get("mode"))
     config = run / "config.toml"
-    plant = ""
+    resolved: dict[str, Any] = {}
     if config.exists():
         import tomllib
         resolved = tomllib.loads(config.read_text())
-        plant = str(resolved.get("plant", {}).get("model", ""))
         for m in meta.values():
-            m.update(name=resolved.get("run", {}).get("name", run.name), plant=plant,
+            m.update(name=resolved.get("run", {}).get("name", run.name),
+                     plant=str(resolved.get("plant", {}).get("model", "")),
                      rate_hz=resolved.get("run", {}).get("control_rate_hz"))
+    rate = float(resolved.get("run", {}).get("control_rate_hz") or 1)
+    panels = checked_panels(resolved.get("live"), {r: m["columns"] for r, m in meta.items()},
+                            {r: m["groups"] for r, m in meta.items()}, resolved, rate, str(config))
+    thd = []
+    for i, spec in enumerate(panels):  # the summary's own windows: consecutive, from the run's start
+        if spec.kind != "thd":
+            continue
+        role = spec.signals[0].split(".")[0]
+        rec = load_record(run / role)
+        n, _ = power.window_samples(rate, spec.fundamental_hz, spec.cycles)
+        for k in range(len(rec) // n):
+            window = slice(k * n, (k + 1) * n)
+            thd.append(thd_entry(i, spec, rec.data[window, 0],
+                                 {s: rec[s.split(".", 1)[1]][window] for s in spec.signals}, rate))
     for role in (*names, "offline"):
         path = run / f"{role}.node.json"
         if path.exists():
@@ -291,7 +409,7 @@ def load_view(run: Path) -> dict[str, Any]:
     applied = [{"t": "applied", "tick": e["tick"], "name": e["name"], "value": e["value"],
                 "old": e.get("old")} for e in events if e.get("event") == "param"]
     return _finite_tree({"meta": meta, "rows": rows, "state": state, "applied": applied, "run": str(run),
-                    "panels": panels_for(plant)})
+                         "panels": page_panels(panels), "thd": thd})
 
 
 def _exit_with(pid: int) -> None:
@@ -313,10 +431,7 @@ def app(hub: Hub) -> Starlette:
         return FileResponse(STATIC / "index.html")
 
     async def panels(request: Request) -> Response:
-        plant = next((str(m.get("plant", "")) for m in hub.meta.values()), "")
-        if hub.view is not None:
-            return JSONResponse(hub.view["panels"])
-        return JSONResponse(panels_for(plant))
+        return JSONResponse(hub.page_panels())
 
     async def socket(ws: WebSocket) -> None:
         await ws.accept()
@@ -336,7 +451,7 @@ def app(hub: Hub) -> Starlette:
         if hub.prefix is not None:
             hub.connect()
             tasks += [asyncio.create_task(hub.listen(r)) for r in ROLES]
-            tasks.append(asyncio.create_task(hub.ask_meta()))
+            tasks += [asyncio.create_task(hub.ask_meta()), asyncio.create_task(hub.ask_thd())]
         try:
             yield
         finally:

@@ -15,12 +15,17 @@ never obeyed and never fatal.
 
 Messages are msgpack maps with a type ``t``: ``meta`` (columns, units, tunables, rates), ``rows``
 (a row of the node's record), ``state`` (``running``, ``paused``, ``ended``), ``stats``
-(counters), ``applied`` and ``refused`` (a parameter change).
+(counters), ``applied`` and ``refused`` (a parameter change), and ``window``: the view's live
+THD needs whole cycles of a signal at the full control rate, which the decimated rows do not
+hold. Asked (op ``window``: record columns, a number of ticks), the tap keeps those columns of
+every row for that many consecutive ticks (an index and an append a tick) and sends them in one
+message; the THD itself is computed by the view, never on the tick.
 """
 
 from __future__ import annotations
 
 import time
+from array import array
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict
@@ -49,6 +54,10 @@ BATCH_ROWS = 10
 view's requests: one message and two socket queries every ``10 * every`` ticks."""
 HOLD_SLICE_MS = 50
 """A paused node's wait for the view's next request, between the link's heartbeats."""
+WINDOW_MAX_VALUES = 1 << 16
+"""Values (columns x ticks, the tick column included) one ``window`` holds at most: 512 KiB, under
+the view's message limit (1 MiB)."""
+WINDOW_MAX_COLUMNS = 12
 
 
 class TapError(ValueError):
@@ -107,6 +116,9 @@ class NodeTap:
         self._stats_ns = 0
         self._batch: list[Sequence[float]] = []
         self._sent_meta = False
+        self._window: tuple[list[int], int, array[float]] | None = None
+        """A ``window`` being gathered: (record columns, ticks asked, values: tick then the
+        columns of each row)."""
         self._meta_asked = False
         """Until the view has asked for the meta once, it goes out with every stats message (the
         first may have gone before the view was connected, and dropped)."""
@@ -154,7 +166,17 @@ class NodeTap:
         """``done`` ticks are complete and ``row`` is the last one's record row: publish it, take
         the view's requests, and, paused, hold here (``hold``: the link's keep-alive) until told
         to go on."""
+        if self._window is not None:
+            self._gather(row)
+            if done % self.every and not (self.hold_at is not None and done >= self.hold_at):
+                # a row for the window only: the decimated rows stay on the same ticks
+                self.next = done + 1 if self._window is not None else (done // self.every + 1) * self.every
+                if self.hold_at is not None:
+                    self.next = min(self.next, self.hold_at)
+                return
         self.next = (done // self.every + 1) * self.every  # both nodes on the same ticks, a step or not
+        if self._window is not None:
+            self.next = done + 1
         self._batch.append(row)
         stepped = self.hold_at is not None and done >= self.hold_at
         if len(self._batch) < BATCH_ROWS and not stepped and not self.paused:
@@ -180,6 +202,20 @@ class NodeTap:
             self.publish_stats(done)
         if self.hold_at is not None:
             self.next = min(self.next, self.hold_at)
+        if self._window is not None:
+            self.next = min(self.next, done + 1)
+
+    def _gather(self, row: Sequence[float]) -> None:
+        """One row into the window being gathered; the window sent once it is whole."""
+        assert self._window is not None
+        columns, ticks, values = self._window
+        values.append(row[0])
+        for c in columns:
+            values.append(row[c])
+        if len(values) >= ticks * (len(columns) + 1):
+            self._window = None
+            self.publish("window", columns=[self.meta["columns"][c] for c in columns], ticks=ticks,
+                         values=values.tobytes())
 
     def _hold(self, done: int, hold: Callable[[], None]) -> None:
         self.set_state("paused", tick=done)
@@ -228,10 +264,26 @@ class NodeTap:
                 return
             self.paused = op == "pause"
             self.hold_at = done + n if op == "step" else None
+        elif op == "window":
+            self._ask_window(msg.get("columns"), msg.get("ticks"))
         elif op == "set" and self.role == "controller":
             self._set(msg.get("name"), msg.get("value"), done)
         else:
             self._refuse("refused_op", f"the {self.role} takes no {op!r} request")
+
+    def _ask_window(self, columns: object, ticks: object) -> None:
+        names = self.meta.get("columns", [])
+        if (not isinstance(columns, list) or not 1 <= len(columns) <= WINDOW_MAX_COLUMNS
+                or any(type(c) is not int or not 0 <= c < len(names) for c in columns)):
+            self._refuse("refused_window", f"window expects 1 to {WINDOW_MAX_COLUMNS} column indices "
+                         f"of this record (0 to {len(names) - 1}), got {columns!r}")
+            return
+        if type(ticks) is not int or not 1 <= ticks <= WINDOW_MAX_VALUES // (len(columns) + 1):
+            self._refuse("refused_window", f"window expects 1 to {WINDOW_MAX_VALUES // (len(columns) + 1)} "
+                         f"ticks of {len(columns)} columns, got {ticks!r}")
+            return
+        if self._window is None:  # (one at a time: another asked meanwhile is the same one)
+            self._window = (list(columns), ticks, array("d"))
 
     def _set(self, name: object, value: object, done: int) -> None:
         tunable = self.tunable(name)

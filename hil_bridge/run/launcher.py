@@ -123,14 +123,16 @@ def free_port() -> int:
 def start_view(run_dir: Path, port: int, env: dict[str, str], node_cpus: set[int],
                verbose: bool = True) -> tuple[str, subprocess.Popen[bytes]]:
     """The live view's server (``hil watch``) on 127.0.0.1:``port`` (0: a free one), reading the
-    nodes' taps under a private folder: (the tap prefix, the server's process). It runs on the
-    CPUs the nodes are not placed on, where there are any (its work is the page's, not the loop's)."""
+    nodes' taps under a private folder, with the panels of the run's ``config.toml``: (the tap
+    prefix, the server's process). It runs on the CPUs the nodes are not placed on, where there
+    are any (its work is the page's, not the loop's)."""
     folder = tempfile.mkdtemp(prefix="hil-tap-")
     atexit.register(shutil.rmtree, folder, ignore_errors=True)
     prefix = f"ipc://{folder}/tap"
     port = port or free_port()
     cmd = [sys.executable, "-m", "hil_bridge.cli", "watch", prefix, "--port", str(port),
-           "--exit-with", str(os.getpid())]  # in a session of its own: it must not outlive the launcher
+           "--exit-with", str(os.getpid()),  # in a session of its own: it must not outlive the launcher
+           "--config", str(run_dir / "config.toml")]
     with open(run_dir / "view.log", "wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, env=env)

@@ -6,7 +6,7 @@
 const ROLES = ["plant", "controller"];
 const COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
 const hil = {
-  mode: "live", meta: {}, state: {}, stats: {}, rows: {plant: [], controller: []}, applied: [],
+  mode: "live", meta: {}, state: {}, stats: {}, rows: {plant: [], controller: []}, applied: [], thd: [],
   panels: null, charts: [], cursorT: null, lastStats: null, rtf: null, dirty: true,
 };
 window.hil = hil;
@@ -76,21 +76,52 @@ function markersPlugin() {
   }]}};
 }
 
+function thdData(index, series, limit) {
+  // x: the end of each window (s); one THD series (%) per signal, then the limit line
+  const entries = hil.thd.filter(e => e.panel === index);
+  return [entries.map(e => e.t_s), ...series.map(s => entries.map(e => e.values[s] ?? null)),
+          entries.map(() => limit)];
+}
+
+function showTHD(ch) {
+  const last = hil.thd.filter(e => e.panel === ch.index).pop();
+  ch.numbers.innerHTML = ch.series.map(s => {
+    const v = last ? last.values[s] : null;
+    const over = v !== null && v !== undefined && v > ch.limit;
+    return `<span class="thd-value${over ? " over" : ""}" data-signal="${s}">${s}: ` +
+      `<b>${v === null || v === undefined ? "-" : v.toFixed(2)}</b> %</span>`;
+  }).join(" ") + (last ? ` <span class="thd-window">(ticks ${last.from_tick}..${last.tick})</span>` : "");
+}
+
 function buildCharts() {
   if (!hil.panels || !Object.keys(hil.meta).length || hil.charts.length) return;
   const host = $("charts");
-  for (const p of hil.panels) {
-    const series = expand(p.series);
-    if (!series.length) continue;
+  hil.panels.forEach((p, index) => {
+    const series = p.kind === "thd" ? p.signals : expand(p.signals);
+    if (!series.length) return;
     const div = document.createElement("div");
     div.className = "chart";
     div.innerHTML = `<h3>${p.title}</h3>`;
     host.appendChild(div);
+    if (p.kind === "thd") {
+      const numbers = document.createElement("div");
+      numbers.className = "thd";
+      div.appendChild(numbers);
+      const opts = {
+        width: 420, height: 160, legend: {show: true}, scales: {x: {time: false}},
+        series: [{label: "t (s)"}, ...series.map((s, i) => ({label: `THD ${s} (%)`, stroke: COLORS[i % COLORS.length],
+                                                             width: 1, points: {show: true}})),
+                 {label: `limit ${p.limit_pct} %`, stroke: "#b00", dash: [5, 4], width: 1}],
+      };
+      const u = new uPlot(opts, thdData(index, series, p.limit_pct), div);
+      hil.charts.push({kind: "thd", u, series, index, numbers, limit: p.limit_pct});
+      return;
+    }
     if (p.kind === "xy") {
       const c = document.createElement("canvas");
       c.width = 420; c.height = 200; div.appendChild(c);
       hil.charts.push({kind: "xy", canvas: c, series});
-      continue;
+      return;
     }
     const opts = {
       width: 420, height: 180, legend: {show: true}, scales: {x: {time: false}},
@@ -100,7 +131,7 @@ function buildCharts() {
     };
     const u = new uPlot(opts, alignedData(series), div);
     hil.charts.push({kind: "line", u, series});
-  }
+  });
 }
 
 function drawXY(ch) {
@@ -142,7 +173,9 @@ function redraw() {
   hil.dirty = false;
   buildCharts();
   for (const ch of hil.charts) {
-    if (ch.kind === "xy") drawXY(ch); else ch.u.setData(alignedData(ch.series));
+    if (ch.kind === "xy") drawXY(ch);
+    else if (ch.kind === "thd") { ch.u.setData(thdData(ch.index, ch.series, ch.limit)); showTHD(ch); }
+    else ch.u.setData(alignedData(ch.series));
   }
   const ix = columnIndex("plant");
   if (ix) {
@@ -257,6 +290,7 @@ function take(msg) {
       break;
     }
     case "applied": hil.applied.push(msg); showApplied(); break;
+    case "thd": hil.thd.push(msg); if (hil.thd.length > KEEP) hil.thd.shift(); break;
     case "refused": message(`refused by the ${role}: ${msg.reason}`, "refused"); break;
   }
   hil.dirty = true;
@@ -295,6 +329,7 @@ function hello(msg) {
   hil.state = msg.state || {};
   hil.stats = msg.stats || {};
   hil.applied = msg.applied || [];
+  hil.thd = msg.thd || [];
   hil.run = msg.run;
   for (const role of ROLES) hil.rows[role] = ((msg.rows || {})[role] || []).map(([tick, row]) => [row[0], row]);
   if (msg.mode === "view") {
