@@ -289,13 +289,22 @@ def _serve(args: argparse.Namespace, prefix: str | None = None, view: dict[str, 
         print(f"hil {args.command}: --port: expected a TCP port (0 to 65535), got {args.port}",
               file=sys.stderr)
         return int(Exit.CONFIG)
+    import socket
+
     from hil_bridge import config
     from hil_bridge.live.server import Hub, serve
-    from hil_bridge.run.launcher import free_port
+    from hil_bridge.run.launcher import view_listener
     path = getattr(args, "config", None)
     hub = Hub(prefix, list(config.load(path).panels) if path else None)  # its [live] panels
     hub.view = view
-    serve(hub, args.port or free_port(), exit_with=getattr(args, "exit_with", None))
+    fd = getattr(args, "listen_fd", None)
+    try:  # (hil run's launcher binds the port and hands it over: no one can take it meanwhile)
+        listener = socket.socket(fileno=fd) if fd is not None else view_listener(args.port)
+    except OSError as exc:
+        print(f"hil {args.command}: --port {args.port}: expected a free port on 127.0.0.1: {exc.strerror}",
+              file=sys.stderr)
+        return int(Exit.ENDPOINT)
+    serve(hub, listener, exit_with=getattr(args, "exit_with", None))
     return int(Exit.OK)
 
 
@@ -540,6 +549,7 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("watch", help="serve the live view of nodes started with --tap ipc://PATH")
     p.add_argument("prefix", metavar="ipc://PATH")
     p.add_argument("--exit-with", type=int, metavar="PID", help=argparse.SUPPRESS)  # hil run's launcher
+    p.add_argument("--listen-fd", type=int, metavar="FD", help=argparse.SUPPRESS)  # its bound socket
     p.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
     p.add_argument("--config", metavar="CONFIG", help="the nodes' config, for its [live] panels (default: "
                    "the plant's own, without a live THD)")

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,7 +21,7 @@ import msgpack
 import pytest
 import zmq
 
-from conftest import QUAD, ROOT, Processes, events, free_tcp_port, hil, outcome, wait_for
+from conftest import QUAD, ROOT, Processes, events, hil, outcome, wait_for
 from hil_bridge.core.protocols import Tunable
 from hil_bridge.core.records import EventLog
 from hil_bridge.live.server import Hub
@@ -228,6 +230,26 @@ def start_live(procs: Processes, run: Path, port: int, duration_s: float) -> sub
                        "--out", str(run))
 
 
+def served_port(proc: subprocess.Popen[str], timeout: float = 120) -> int:
+    """The port that ``hil run --live 0`` or ``hil view/watch --port 0`` printed (``live view:
+    http://127.0.0.1:PORT/``): bound before it is printed, so no other process can have it."""
+    found: list[int] = []
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            match = re.search(r"live view: http://127\.0\.0\.1:(\d+)/", line)
+            if match:
+                found.append(int(match.group(1)))
+                return
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    reader.join(timeout)
+    assert found, f"{proc.args}: no 'live view:' line within {timeout} s (exit {proc.poll()})"
+    return found[0]
+
+
 def ws_connect(port: int, timeout: float = 60) -> Any:
     from websockets.sync.client import connect
     end = time.monotonic() + timeout
@@ -253,8 +275,9 @@ def until(ws: Any, want: Any, timeout: float = 120) -> dict[str, Any]:
 
 def test_a_change_is_applied_at_a_tick_and_replays_bit_for_bit_and_a_viewer_leaving_changes_nothing(
         procs: Processes, tmp_path: Path) -> None:
-    run, port = tmp_path / "run", free_tcp_port()
-    launcher = start_live(procs, run, port, 30.0)
+    run = tmp_path / "run"
+    launcher = start_live(procs, run, 0, 30.0)
+    port = served_port(launcher)
     with ws_connect(port) as ws:
         until(ws, lambda m: m.get("t") == "meta" and m["role"] == "controller")
         ws.send(json.dumps({"op": "pause"}))  # held, so that the change lands mid-run however fast it goes
@@ -281,6 +304,18 @@ def test_a_change_is_applied_at_a_tick_and_replays_bit_for_bit_and_a_viewer_leav
     assert hil("compare", str(replay), str(run), "--exact").returncode == 0
     assert hil("sim", str(QUAD), "--set", "run.duration_s=30.0", "--out", str(plain)).returncode == 0
     assert hil("compare", str(plain), str(run), "--exact").returncode == 1  # the change did change it
+
+
+def test_a_live_port_that_is_taken_is_refused_and_nothing_starts(tmp_path: Path) -> None:
+    import socket
+    with socket.socket() as taken:  # another process's server on the port asked for
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        run = tmp_path / "run"
+        done = hil("run", str(QUAD), "--set", "run.duration_s=0.5", "--live", str(port), "--out", str(run))
+        assert done.returncode == 5 and f"--live {port}: expected a free port" in done.stderr, done.stderr
+        assert not list(run.glob("*.node.json"))  # no node started
 
 
 def test_replay_refuses_a_run_of_another_configuration(tmp_path: Path) -> None:
@@ -332,8 +367,9 @@ def tick(page: Any) -> int:
 
 
 def test_the_page_shows_a_lockstep_run_and_steers_it(browser: Any, procs: Processes, tmp_path: Path) -> None:
-    run, port = tmp_path / "run", free_tcp_port()
-    launcher = start_live(procs, run, port, 600.0)
+    run = tmp_path / "run"
+    launcher = start_live(procs, run, 0, 600.0)
+    port = served_port(launcher)
     page = browser.new_page(viewport={"width": 1300, "height": 900})
     try:
         wait_for(lambda: _opens(page, port), 60, "the page to open")
@@ -406,9 +442,10 @@ def _opens(page: Any, port: int) -> bool:
 
 
 def test_a_finished_run_opens_with_a_time_cursor(browser: Any, procs: Processes, tmp_path: Path) -> None:
-    run, port = tmp_path / "run", free_tcp_port()
+    run = tmp_path / "run"
     assert hil("sim", str(QUAD), "--set", "run.duration_s=2.0", "--out", str(run)).returncode == 0
-    viewer = procs.start("view", str(run), "--port", str(port))
+    viewer = procs.start("view", str(run), "--port", "0")
+    port = served_port(viewer)
     page = browser.new_page(viewport={"width": 1300, "height": 900})
     try:
         wait_for(lambda: _opens(page, port), 60, "the page to open")
@@ -443,8 +480,9 @@ def test_the_filter_page_shows_a_live_thd_that_agrees_with_the_summary(
 
     from hil_bridge.analysis import power
     from hil_bridge.core.records import load_record
-    run, port = tmp_path / "run", free_tcp_port()
-    launcher = procs.start("run", str(SAPF), "--live", str(port), "--out", str(run))
+    run = tmp_path / "run"
+    launcher = procs.start("run", str(SAPF), "--live", "0", "--out", str(run))
+    port = served_port(launcher)
     page = browser.new_page(viewport={"width": 1300, "height": 900})
     try:
         wait_for(lambda: _opens(page, port), 60, "the page to open")
@@ -471,8 +509,8 @@ def test_the_filter_page_shows_a_live_thd_that_agrees_with_the_summary(
     assert live == pytest.approx(power.thd_pct(power.harmonics(rec["i_s"][ticks], 20_000, 50.0)), rel=1e-12)
 
     # the finished run: the THD strip holds the summary's own windows
-    port = free_tcp_port()
-    viewer = procs.start("view", str(run), "--port", str(port))
+    viewer = procs.start("view", str(run), "--port", "0")
+    port = served_port(viewer)
     page = browser.new_page(viewport={"width": 1300, "height": 900})
     try:
         wait_for(lambda: _opens(page, port), 60, "the page to open")
@@ -493,9 +531,9 @@ def test_the_configs_panels_are_the_pages_live_and_for_a_finished_run(
     cfg.write_text(QUAD.read_text() + '\n[[live.panels]]\ntitle = "height against reference"\n'
                    'signals = ["plant.z", "controller.z_ref"]\n\n[[live.panels]]\ntitle = "rotors"\n'
                    'signals = ["plant.*inputs"]\n')
-    run, port = tmp_path / "run", free_tcp_port()
-    launcher = procs.start("run", str(cfg), "--set", "run.duration_s=2.0", "--live", str(port),
-                           "--out", str(run))
+    run = tmp_path / "run"
+    launcher = procs.start("run", str(cfg), "--set", "run.duration_s=2.0", "--live", "0", "--out", str(run))
+    port = served_port(launcher)
     want = ["height against reference", "rotors"]
     page = browser.new_page(viewport={"width": 1300, "height": 900})
     try:
@@ -506,8 +544,8 @@ def test_the_configs_panels_are_the_pages_live_and_for_a_finished_run(
     finally:
         page.close()
     assert launcher.wait(300) == 0, launcher.communicate()
-    port = free_tcp_port()
-    viewer = procs.start("view", str(run), "--port", str(port))
+    viewer = procs.start("view", str(run), "--port", "0")
+    port = served_port(viewer)
     page = browser.new_page(viewport={"width": 1300, "height": 900})
     try:
         wait_for(lambda: _opens(page, port), 60, "the page to open")

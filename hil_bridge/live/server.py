@@ -21,6 +21,7 @@ import json
 import math
 import os
 import signal
+import socket
 import threading
 import time
 from collections import deque
@@ -464,16 +465,16 @@ def app(hub: Hub) -> Starlette:
                              Mount("/static", StaticFiles(directory=STATIC))], lifespan=lifespan)
 
 
-def serve(hub: Hub, port: int, quiet: bool = False, exit_with: int | None = None) -> None:
-    """Serve the page on 127.0.0.1:``port`` until interrupted (SIGINT, SIGTERM), or until the
-    process ``exit_with`` (``hil run``'s launcher) is gone, however it ended."""
+def serve(hub: Hub, listener: socket.socket, quiet: bool = False, exit_with: int | None = None) -> None:
+    """Serve the page on ``listener`` (a socket listening on 127.0.0.1) until interrupted (SIGINT,
+    SIGTERM), or until the process ``exit_with`` (``hil run``'s launcher) is gone, however it
+    ended. The socket is bound before its port is printed: the printed port is this server's."""
     import uvicorn
     if exit_with is not None:
         threading.Thread(target=_exit_with, args=(exit_with,), daemon=True).start()
-    config = uvicorn.Config(app(hub), host="127.0.0.1", port=port, log_level="warning",
-                            ws="websockets-sansio", lifespan="on")
+    config = uvicorn.Config(app(hub), log_level="warning", ws="websockets-sansio", lifespan="on")
     server = uvicorn.Server(config)
     if not quiet:
-        print(f"live view: http://127.0.0.1:{port}/", flush=True)
-    server.run()
+        print(f"live view: http://127.0.0.1:{listener.getsockname()[1]}/", flush=True)
+    server.run(sockets=[listener])
 

@@ -120,22 +120,46 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
-def start_view(run_dir: Path, port: int, env: dict[str, str], node_cpus: set[int],
+def view_listener(port: int) -> socket.socket:
+    """A listening socket on 127.0.0.1:``port`` (0: one the kernel picks) for the live view's
+    server: bound here and handed to it, so that no other process can take the port between its
+    choice and the server's start (OSError: the port is taken)."""
+    sock = socket.socket()
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(("127.0.0.1", port))
+        sock.listen(128)
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+def _answers_http(port: int) -> bool:
+    """Whether an HTTP server (not merely a listening socket) answers on 127.0.0.1:``port``."""
+    with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1.0) as probe:
+        probe.sendall(b"HEAD /panels HTTP/1.0\r\n\r\n")
+        return probe.recv(5) == b"HTTP/"
+    return False
+
+
+def start_view(run_dir: Path, listener: socket.socket, env: dict[str, str], node_cpus: set[int],
                verbose: bool = True) -> tuple[str, subprocess.Popen[bytes]]:
-    """The live view's server (``hil watch``) on 127.0.0.1:``port`` (0: a free one), reading the
-    nodes' taps under a private folder, with the panels of the run's ``config.toml``: (the tap
-    prefix, the server's process). It runs on the CPUs the nodes are not placed on, where there
-    are any (its work is the page's, not the loop's)."""
+    """The live view's server (``hil watch``) on ``listener`` (:func:`view_listener`), reading
+    the nodes' taps under a private folder, with the panels of the run's ``config.toml``: (the
+    tap prefix, the server's process). It runs on the CPUs the nodes are not placed on, where
+    there are any (its work is the page's, not the loop's)."""
     folder = tempfile.mkdtemp(prefix="hil-tap-")
     atexit.register(shutil.rmtree, folder, ignore_errors=True)
     prefix = f"ipc://{folder}/tap"
-    port = port or free_port()
-    cmd = [sys.executable, "-m", "hil_bridge.cli", "watch", prefix, "--port", str(port),
+    port = int(listener.getsockname()[1])
+    cmd = [sys.executable, "-m", "hil_bridge.cli", "watch", prefix, "--listen-fd", str(listener.fileno()),
            "--exit-with", str(os.getpid()),  # in a session of its own: it must not outlive the launcher
            "--config", str(run_dir / "config.toml")]
     with open(run_dir / "view.log", "wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True, env=env)
+                                start_new_session=True, env=env, pass_fds=(listener.fileno(),))
+    listener.close()  # the server's now
     free = set(os.sched_getaffinity(0)) - node_cpus
     if free and -1 not in node_cpus:
         with contextlib.suppress(OSError):
@@ -143,10 +167,7 @@ def start_view(run_dir: Path, port: int, env: dict[str, str], node_cpus: set[int
     # Up before the nodes start: the page gets the run from its first rows, and the server's own
     # start-up (its imports, a second of CPU) is not paid while the loop runs.
     give_up = time.monotonic() + VIEW_START_S
-    while proc.poll() is None and time.monotonic() < give_up:
-        with socket.socket() as probe:
-            if probe.connect_ex(("127.0.0.1", port)) == 0:
-                break
+    while proc.poll() is None and time.monotonic() < give_up and not _answers_http(port):
         time.sleep(0.05)
     if verbose:
         print(f"live view: http://127.0.0.1:{port}/", flush=True)
@@ -193,7 +214,13 @@ def launch(cfg: Config, run_dir: Path, verbose: bool = True, live: int | None = 
     interrupted: list[tuple[str, float]] = []
     view: tuple[str, subprocess.Popen[bytes]] | None = None
     if live is not None:
-        view = start_view(run_dir, live, {k: v for k, v in env.items() if k != RUN_SECRET_ENV},
+        try:
+            listener = view_listener(live)
+        except OSError as exc:
+            print(f"hil run: --live {live}: expected a free port on 127.0.0.1: {exc.strerror}; nothing was "
+                  "started", file=sys.stderr)
+            return int(Exit.ENDPOINT)
+        view = start_view(run_dir, listener, {k: v for k, v in env.items() if k != RUN_SECRET_ENV},
                           set(cpus.values()), verbose)
         events.emit("live_view", pid=view[1].pid)
 
