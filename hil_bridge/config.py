@@ -33,6 +33,7 @@ from hil_bridge.board.faults import (
 from hil_bridge.core import protocols, registry
 from hil_bridge.core.constants import MODES
 from hil_bridge.core.errors import ConfigError
+from hil_bridge.core.panels import PanelSpec, checked_panels, resolved_panels
 from hil_bridge.core.protocols import (
     ArduPilotPlant,
     ChecksConfig,
@@ -49,7 +50,6 @@ from hil_bridge.core.records import controller_layout, plant_layout
 from hil_bridge.core.tables import build, build_parts, coerce, plain
 from hil_bridge.link.endpoints import endpoint_problem
 from hil_bridge.link.settings import LinkSection
-from hil_bridge.live.panels import PanelSpec, checked_panels, resolved_panels
 
 MAX_CONTROL_RATE_HZ = 1_000_000
 """A tick is at least one frame each way and one step of the law. The fastest bare exchange here,
@@ -215,7 +215,7 @@ class Config:
     """``[[faults]]``, each with its window in ticks (:mod:`hil_bridge.board.faults`)."""
     panels: tuple[PanelSpec, ...] = ()
     """The live view's panels: ``[[live.panels]]``, else the plant's defaults
-    (:mod:`hil_bridge.live.panels`)."""
+    (:mod:`hil_bridge.core.panels`)."""
 
     @property
     def substeps(self) -> int:

@@ -161,7 +161,7 @@ def test_the_tap_sends_a_window_of_consecutive_rows_when_asked_and_refuses_a_bad
 def test_the_server_computes_the_thd_of_a_window_it_asked_for_and_drops_any_other() -> None:
     import numpy as np
 
-    from hil_bridge.live.panels import PanelSpec
+    from hil_bridge.core.panels import PanelSpec
     spec = PanelSpec("thd", ("plant.i_s",), kind="thd", fundamental_hz=50.0)
     hub = Hub("ipc:///unused", [spec])
     hub.meta = {"plant": {"columns": ["tick", "t_s", "i_s"], "rate_hz": 10_000}}

@@ -41,9 +41,9 @@ from starlette.staticfiles import StaticFiles
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from hil_bridge.analysis import power
+from hil_bridge.core.panels import PanelSpec, checked_panels, default_panels, page_panels
 from hil_bridge.core.protocols import Tunable
 from hil_bridge.core.records import load_record, read_events, records_in
-from hil_bridge.live.panels import PanelSpec, checked_panels, default_panels, page_panels
 from hil_bridge.live.tap import TAP_HWM, tap_endpoints
 
 STATIC = Path(__file__).parent / "static"
