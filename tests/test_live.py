@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,7 +21,7 @@ import msgpack
 import pytest
 import zmq
 
-from conftest import QUAD, ROOT, Processes, events, free_tcp_port, hil, outcome, wait_for
+from conftest import QUAD, ROOT, Processes, events, hil, outcome, wait_for
 from hil_bridge.core.protocols import Tunable
 from hil_bridge.core.records import EventLog
 from hil_bridge.live.server import Hub
@@ -111,6 +113,86 @@ def test_the_node_refuses_and_counts_bad_requests_and_applies_a_good_one(prefix:
         tap.close("ended", "test", 0)
 
 
+def test_the_tap_sends_a_window_of_consecutive_rows_when_asked_and_refuses_a_bad_one(
+        prefix: str, tmp_path: Path) -> None:
+    meta = {"columns": ["tick", "t_s", "i_s", "i_L"]}
+    tap = NodeTap(prefix, "plant", meta, 5, EventLog(tmp_path / "events.jsonl", "plant"))
+    ctx = zmq.Context()
+    reader = ctx.socket(zmq.PULL)
+    reader.connect(tap_endpoints(prefix, "plant")[0])
+    push = ctx.socket(zmq.PUSH)
+    push.connect(tap_endpoints(prefix, "plant")[1])
+    try:
+        for bad in ({"op": "window", "columns": [4], "ticks": 10},
+                    {"op": "window", "columns": [2], "ticks": 0},
+                    {"op": "window", "columns": "i_s", "ticks": 10},
+                    {"op": "window", "columns": [2], "ticks": 10**6}):
+            push.send(msgpack.packb(bad))
+        push.send(msgpack.packb({"op": "window", "columns": [3, 2], "ticks": 23}))
+        calls, k = [], 0
+        while tap.counters["requests"] < 5 or tap._window is not None:  # the plant's loop: k ticks done
+            row = [float(k), k / 100.0, 10.0 * k, -float(k)]
+            k += 1
+            if k >= tap.next:
+                calls.append(k)
+                tap.after(k, row)
+            assert k < 100_000, tap.counters
+        assert tap.counters["refused_window"] == 4
+        got: dict[str, list[Any]] = {"rows": [], "window": []}
+        while reader.poll(200):
+            msg = msgpack.unpackb(reader.recv())
+            if msg["t"] in got:
+                got[msg["t"]].append(msg)
+        (window,) = got["window"]
+        import numpy as np
+        values = np.frombuffer(window["values"]).reshape(23, 3)
+        start = int(values[0, 0])
+        assert window["columns"] == ["i_L", "i_s"] and window["ticks"] == 23
+        assert values[:, 0].tolist() == list(range(start, start + 23))  # every tick, none left out
+        assert (values[:, 1] == -values[:, 0]).all() and (values[:, 2] == 10.0 * values[:, 0]).all()
+        # the decimated rows stay on their ticks (every 5th) while the window is gathered
+        assert all((r[0] + 1) % 5 == 0 for m in got["rows"] for r in m["rows"])
+        assert set(range(start + 1, start + 24)) <= set(calls)
+    finally:
+        ctx.destroy(linger=0)
+        tap.close("ended", "test", 0)
+
+
+def test_the_server_computes_the_thd_of_a_window_it_asked_for_and_drops_any_other() -> None:
+    import numpy as np
+
+    from hil_bridge.core.panels import PanelSpec
+    spec = PanelSpec("thd", ("plant.i_s",), kind="thd", fundamental_hz=50.0)
+    hub = Hub("ipc:///unused", [spec])
+    hub.meta = {"plant": {"columns": ["tick", "t_s", "i_s"], "rate_hz": 10_000}}
+    hub.state = {"plant": {"state": "running"}}
+    hub.pages = {object()}  # type: ignore[arg-type]  # a page is open
+    role, req = hub.thd_request(100.0) or ("", {})
+    assert (role, req) == ("plant", {"op": "window", "columns": [2], "ticks": 2000})  # 10 cycles at 10 kHz
+    assert hub.thd_request(100.1) is None  # one at a time
+    ticks = np.arange(500, 2500, dtype=float)
+    w = 2 * np.pi * 50.0 * ticks / 10_000
+    i_s = 10 * np.sin(w) + 1.0 * np.sin(3 * w + 0.3) + 0.5 * np.sin(5 * w)  # THD sqrt(0.1^2 + 0.05^2)
+
+    def window(t: np.ndarray, x: np.ndarray, **fields: Any) -> dict[str, Any]:
+        return {"t": "window", "role": "plant", "columns": ["i_s"], "ticks": len(t),
+                "values": np.column_stack([t, x]).tobytes(), **fields}
+
+    gapped = ticks.copy()
+    gapped[1000:] += 1
+    for bad in (window(ticks[:-1], i_s[:-1]), window(gapped, i_s), window(ticks, i_s, columns=["i_L"]),
+                window(ticks, i_s) | {"values": b"short"},
+                window(ticks, np.where(ticks == 900, np.nan, i_s))):
+        hub.take("plant", bad)
+    assert hub.counters["malformed"] == 5 and not hub.thd
+    hub.take("plant", window(ticks, i_s))
+    (entry,) = hub.thd
+    assert entry["values"]["plant.i_s"] == pytest.approx(100 * np.hypot(0.1, 0.05), rel=1e-9)
+    assert (entry["from_tick"], entry["tick"], entry["t_s"]) == (500, 2499, 0.25)
+    hub.take("plant", window(ticks, i_s))  # not asked for any more: dropped
+    assert hub.counters["malformed"] == 6 and len(hub.thd) == 1 and hub.pending == [entry]
+
+
 def hub_with(mode: str = "lockstep") -> Hub:
     hub = Hub()
     hub.meta = {"controller": {"tunables": [vars(t) for t in Gains().tunables()]},
@@ -148,6 +230,26 @@ def start_live(procs: Processes, run: Path, port: int, duration_s: float) -> sub
                        "--out", str(run))
 
 
+def served_port(proc: subprocess.Popen[str], timeout: float = 120) -> int:
+    """The port that ``hil run --live 0`` or ``hil view/watch --port 0`` printed (``live view:
+    http://127.0.0.1:PORT/``): bound before it is printed, so no other process can have it."""
+    found: list[int] = []
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            match = re.search(r"live view: http://127\.0\.0\.1:(\d+)/", line)
+            if match:
+                found.append(int(match.group(1)))
+                return
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    reader.join(timeout)
+    assert found, f"{proc.args}: no 'live view:' line within {timeout} s (exit {proc.poll()})"
+    return found[0]
+
+
 def ws_connect(port: int, timeout: float = 60) -> Any:
     from websockets.sync.client import connect
     end = time.monotonic() + timeout
@@ -173,8 +275,9 @@ def until(ws: Any, want: Any, timeout: float = 120) -> dict[str, Any]:
 
 def test_a_change_is_applied_at_a_tick_and_replays_bit_for_bit_and_a_viewer_leaving_changes_nothing(
         procs: Processes, tmp_path: Path) -> None:
-    run, port = tmp_path / "run", free_tcp_port()
-    launcher = start_live(procs, run, port, 30.0)
+    run = tmp_path / "run"
+    launcher = start_live(procs, run, 0, 30.0)
+    port = served_port(launcher)
     with ws_connect(port) as ws:
         until(ws, lambda m: m.get("t") == "meta" and m["role"] == "controller")
         ws.send(json.dumps({"op": "pause"}))  # held, so that the change lands mid-run however fast it goes
@@ -201,6 +304,18 @@ def test_a_change_is_applied_at_a_tick_and_replays_bit_for_bit_and_a_viewer_leav
     assert hil("compare", str(replay), str(run), "--exact").returncode == 0
     assert hil("sim", str(QUAD), "--set", "run.duration_s=30.0", "--out", str(plain)).returncode == 0
     assert hil("compare", str(plain), str(run), "--exact").returncode == 1  # the change did change it
+
+
+def test_a_live_port_that_is_taken_is_refused_and_nothing_starts(tmp_path: Path) -> None:
+    import socket
+    with socket.socket() as taken:  # another process's server on the port asked for
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        run = tmp_path / "run"
+        done = hil("run", str(QUAD), "--set", "run.duration_s=0.5", "--live", str(port), "--out", str(run))
+        assert done.returncode == 5 and f"--live {port}: expected a free port" in done.stderr, done.stderr
+        assert not list(run.glob("*.node.json"))  # no node started
 
 
 def test_replay_refuses_a_run_of_another_configuration(tmp_path: Path) -> None:
@@ -252,8 +367,9 @@ def tick(page: Any) -> int:
 
 
 def test_the_page_shows_a_lockstep_run_and_steers_it(browser: Any, procs: Processes, tmp_path: Path) -> None:
-    run, port = tmp_path / "run", free_tcp_port()
-    launcher = start_live(procs, run, port, 600.0)
+    run = tmp_path / "run"
+    launcher = start_live(procs, run, 0, 600.0)
+    port = served_port(launcher)
     page = browser.new_page(viewport={"width": 1300, "height": 900})
     try:
         wait_for(lambda: _opens(page, port), 60, "the page to open")
@@ -326,9 +442,10 @@ def _opens(page: Any, port: int) -> bool:
 
 
 def test_a_finished_run_opens_with_a_time_cursor(browser: Any, procs: Processes, tmp_path: Path) -> None:
-    run, port = tmp_path / "run", free_tcp_port()
+    run = tmp_path / "run"
     assert hil("sim", str(QUAD), "--set", "run.duration_s=2.0", "--out", str(run)).returncode == 0
-    viewer = procs.start("view", str(run), "--port", str(port))
+    viewer = procs.start("view", str(run), "--port", "0")
+    port = served_port(viewer)
     page = browser.new_page(viewport={"width": 1300, "height": 900})
     try:
         wait_for(lambda: _opens(page, port), 60, "the page to open")
@@ -343,3 +460,98 @@ def test_a_finished_run_opens_with_a_time_cursor(browser: Any, procs: Processes,
         viewer.send_signal(signal.SIGINT)
         viewer.communicate(timeout=30)
 
+
+
+SAPF = QUAD.parent / "sapf-sc.toml"
+THD_TOLERANCE = 0.10
+"""How far (relative) the page's last live THD of i_s may be from the summary's, the THD over the
+run's last 10-cycle window. The two windows are different 10-cycle windows of the same steady
+state: the filter's THD changes between them only with what changes from one cycle to the next
+(the DC link's ripple, the PWM carrier's phase against the source). The summary's own steady
+windows of this run (after the first, which holds the gates' enabling) agree within 2 %
+(1.94 to 1.98 %); 10 % leaves room for that and still fails a wrong method, which is off by far
+more: a window of decimated rows cannot see harmonics at all, and a window that is not whole
+cycles leaks the fundamental into its neighbours."""
+
+
+def test_the_filter_page_shows_a_live_thd_that_agrees_with_the_summary(
+        browser: Any, procs: Processes, tmp_path: Path) -> None:
+    import numpy as np
+
+    from hil_bridge.analysis import power
+    from hil_bridge.core.records import load_record
+    run = tmp_path / "run"
+    launcher = procs.start("run", str(SAPF), "--live", "0", "--out", str(run))
+    port = served_port(launcher)
+    page = browser.new_page(viewport={"width": 1300, "height": 900})
+    try:
+        wait_for(lambda: _opens(page, port), 60, "the page to open")
+        page.wait_for_function("hil.charts.some(c => c.kind === 'thd')", timeout=120_000)
+        titles = " ".join(page.locator(".chart h3").all_inner_texts())
+        assert all(name in titles for name in ("v_s", "i_s", "i_L", "Vc", "THD")), titles
+        assert launcher.wait(300) == 0, launcher.communicate()
+        page.wait_for_function("hil.thd.some(e => e.from_tick >= 4000)", timeout=30_000)
+        last = page.evaluate("hil.thd[hil.thd.length - 1]")
+        page.wait_for_function(f"document.querySelector(\".thd-value[data-signal='plant.i_s'] b\")"
+                               f".textContent === {last['values']['plant.i_s']:.2f}.toFixed(2)")
+        page.screenshot(path=str(tmp_path / "thd.png"))
+    finally:
+        page.close()
+    summary = json.loads((run / "summary.json").read_text())["power"]
+    live = last["values"]["plant.i_s"]
+    assert last["from_tick"] >= 4000  # in steady state: after the summary's first window
+    assert live == pytest.approx(summary["thd_pct"], rel=THD_TOLERANCE)
+    assert last["values"]["plant.i_L"] == pytest.approx(summary["thd_other_pct"]["i_L"], rel=THD_TOLERANCE)
+    # the summary's code, on the record's rows of the same ticks: the same number
+    rec = load_record(run / "plant")
+    ticks = slice(last["from_tick"], last["tick"] + 1)
+    assert np.array_equal(rec["tick"][ticks], np.arange(last["from_tick"], last["tick"] + 1))
+    assert live == pytest.approx(power.thd_pct(power.harmonics(rec["i_s"][ticks], 20_000, 50.0)), rel=1e-12)
+
+    # the finished run: the THD strip holds the summary's own windows
+    viewer = procs.start("view", str(run), "--port", "0")
+    port = served_port(viewer)
+    page = browser.new_page(viewport={"width": 1300, "height": 900})
+    try:
+        wait_for(lambda: _opens(page, port), 60, "the page to open")
+        page.wait_for_function("hil.charts.some(c => c.kind === 'thd')")
+        seen = page.evaluate("hil.thd.map(e => [e.t_s, e.values['plant.i_s']])")
+        assert [t for t, _ in seen] == pytest.approx([t for t, _ in summary["thd_series"]], rel=1e-12)
+        assert [v for _, v in seen] == pytest.approx([v for _, v in summary["thd_series"]], rel=1e-12)
+        assert page.inner_text(".thd-value[data-signal='plant.i_s'] b") == f"{summary['thd_pct']:.2f}"
+    finally:
+        page.close()
+        viewer.send_signal(signal.SIGINT)
+        viewer.communicate(timeout=30)
+
+
+def test_the_configs_panels_are_the_pages_live_and_for_a_finished_run(
+        browser: Any, procs: Processes, tmp_path: Path) -> None:
+    cfg = tmp_path / "quad.toml"
+    cfg.write_text(QUAD.read_text() + '\n[[live.panels]]\ntitle = "height against reference"\n'
+                   'signals = ["plant.z", "controller.z_ref"]\n\n[[live.panels]]\ntitle = "rotors"\n'
+                   'signals = ["plant.*inputs"]\n')
+    run = tmp_path / "run"
+    launcher = procs.start("run", str(cfg), "--set", "run.duration_s=2.0", "--live", "0", "--out", str(run))
+    port = served_port(launcher)
+    want = ["height against reference", "rotors"]
+    page = browser.new_page(viewport={"width": 1300, "height": 900})
+    try:
+        wait_for(lambda: _opens(page, port), 60, "the page to open")
+        page.wait_for_function("hil.charts.length > 0", timeout=120_000)
+        assert page.locator(".chart h3").all_inner_texts() == want
+        assert page.evaluate("hil.charts[1].u.series.length") == 1 + 4  # t, then the four rotors' inputs
+    finally:
+        page.close()
+    assert launcher.wait(300) == 0, launcher.communicate()
+    viewer = procs.start("view", str(run), "--port", "0")
+    port = served_port(viewer)
+    page = browser.new_page(viewport={"width": 1300, "height": 900})
+    try:
+        wait_for(lambda: _opens(page, port), 60, "the page to open")
+        page.wait_for_function("hil.charts.length > 0")
+        assert page.locator(".chart h3").all_inner_texts() == want
+    finally:
+        page.close()
+        viewer.send_signal(signal.SIGINT)
+        viewer.communicate(timeout=30)
