@@ -107,3 +107,16 @@ def test_summary_reads_its_records_in_blocks(tmp_path: Path, monkeypatch: pytest
                 assert s[section][name][k] == (v if v is None else pytest.approx(v, rel=1e-12, abs=1e-300))
     for k in ("rtt", "wire"):
         assert s["link"][k] == old["link"][k]  # exact percentiles, whatever the block size
+
+
+def test_a_summary_made_while_the_plants_record_is_still_empty_has_no_link_figures(tmp_path: Path) -> None:
+    """Two nodes started by hand into one folder: the one that ends first prints its summary while
+    the other's record may not have a row yet. That summary leaves out the round trips it cannot
+    know (it used to divide by the plant's zero rows: a traceback at the node's exit)."""
+    run = tmp_path / "run"
+    r = hil("run", str(QUAD), "--out", str(run), "--set", "run.duration_s=0.3")
+    assert r.returncode == 0, r.stderr
+    (run / "plant.f64").write_bytes(b"")  # the plant has not written a row yet
+    (run / "plant.node.json").unlink()  # nor ended
+    s = summary.summarize(run, "lockstep", 1000, "quadrotor-pid", "")
+    assert s["ticks"] == 300 and "rtt" not in s["link"], s["link"]

@@ -239,7 +239,9 @@ def summarize(run_dir: Path, mode: str, rate_hz: int, name: str = "", config_has
     analysis = _plant_analysis(run_dir, plant, ctrl, ticks, plant_cls)
     if analysis:
         out.update(analysis)
-    if plant is not None and ticks > 0 and mode != "offline":
+    # The plant's rows, not the ticks: a node started by hand into one folder with its peer
+    # summarises at its end, perhaps before the peer's record has a row.
+    if plant is not None and min(ticks, plant.rows) > 0 and mode != "offline":
         out["link"] = _link(plant, ctrl, min(ticks, plant.rows), mode)
     if mode != "offline":
         out["link"]["frames"] = {r: n.get("frames", {}) for r, n in nodes.items()}
