@@ -198,9 +198,9 @@ def test_a_fault_the_plant_cannot_have_is_refused(tmp_path: Path, fault: str, ex
 
 def test_a_faults_key_is_set_by_its_index_and_a_margin_searches_it(tmp_path: Path) -> None:
     """``--set faults.0.efficiency=...`` sets the first fault's key, as the file would; so a study
-    can search a fault's severity: the smallest thrust of motor 2 (from 5 s to 12 s of the helix)
-    at which the PID cascade keeps x within 0.5 m lies between no thrust (it falls) and the 60 %
-    the config flies (x within 0.5 m: the README's flight)."""
+    can search a fault's severity: the smallest thrust of motor 2 (from 5 s to 12 s of the helix,
+    flown to 13 s) at which the PID cascade keeps x within 0.5 m lies between no thrust (it falls)
+    and the 60 % the config flies (x within 0.5 m: the README's flight)."""
     motor_fault = CONFIGS / "quadrotor-pid-motor-fault.toml"
     by_file, by_set = tmp_path / "file", tmp_path / "set"
     assert hil("sim", str(faulty(tmp_path, FAULTS.replace("efficiency = 0.6", "efficiency = 0.3"))),
@@ -211,7 +211,8 @@ def test_a_faults_key_is_set_by_its_index_and_a_margin_searches_it(tmp_path: Pat
 
     out = tmp_path / "margin"
     r = hil("margin", str(motor_fault), "--key", "faults.0.efficiency", "--range", "0:0.6", "--tol", "0.05",
-            "--criterion", "metrics.x.max_abs_error<=0.5", "--out", str(out))
+            "--criterion", "metrics.x.max_abs_error<=0.5", "--set", "run.duration_s=13.0",  # to 1 s after
+            "--out", str(out))
     assert r.returncode == 0, r.stdout + r.stderr
     (search,) = json.loads((out / "margin.json").read_text())["searches"]
     found = search["result"]["low"]  # the smallest tolerated: less thrust is worse
