@@ -16,17 +16,26 @@ import contextlib
 import os
 import select
 import socket
+import struct
 import time
 from collections import Counter
 
 from hil_bridge.core.constants import NS_PER_S
 from hil_bridge.link import auth
-from hil_bridge.link.base import WAIT_SLICE_S, EndpointError, PeerGone
+from hil_bridge.link.base import EndpointError, PeerGone
 from hil_bridge.link.codec import MAX_FRAME_BYTES
 from hil_bridge.link.endpoints import UNIX_SCHEME, ensure_endpoint_free, unix_path
 from hil_bridge.link.settings import LinkSection
 
 CLOSED = "it closed the connection"
+NOWAIT = socket.MSG_DONTWAIT
+"""Every call that must not wait says so itself: the connections are blocking sockets whose waits
+the kernel ends after one slice (SO_RCVTIMEO, SO_SNDTIMEO), so that a lockstep receive is one
+``recv`` call, not a ``poll`` and a ``recv``."""
+RECHECK_EVERY = 32
+"""A plant blocked on its peer's connection looks at the others (new connections, anything a
+stranger sent, to count and drop it) once every this many receives, and at every slice that ends
+with nothing from the peer."""
 
 
 class UnixTransport:
@@ -48,6 +57,10 @@ class UnixTransport:
         come and go (one poll call, not a select over lists built on every receive)."""
         self._by_fd: dict[int, tuple[bytes, socket.socket]] = {}
         self._slice_ms = max(1, -(-slice_ns // 1_000_000))
+        self._slice_tv = struct.pack("ll", self._slice_ms // 1000, self._slice_ms % 1000 * 1000)
+        """The wait slice as the kernel's ``struct timeval`` (SO_RCVTIMEO, SO_SNDTIMEO)."""
+        self._recheck = 0
+        """Receives left before the plant looks at its other connections (0: at the next)."""
         if role == "plant":
             ensure_endpoint_free(endpoint)
             listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -65,7 +78,9 @@ class UnixTransport:
             self._poller.register(listener, select.POLLIN)
 
     def _add(self, ident: bytes, conn: socket.socket) -> None:
-        conn.setblocking(False)
+        conn.setblocking(True)  # (Python's own timeouts would poll before every call)
+        conn.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, self._slice_tv)
+        conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, self._slice_tv)
         self.conns[ident] = conn
         self._by_fd[conn.fileno()] = (ident, conn)
         self._poller.register(conn, select.POLLIN)
@@ -113,16 +128,7 @@ class UnixTransport:
         if conn is None:
             raise PeerGone(CLOSED)  # the plant's peer connection was closed, and forgotten
         try:
-            conn.send(payload)
-            return True
-        except BlockingIOError:
-            if not block:
-                return False
-        except OSError as exc:
-            raise PeerGone(f"its connection closed ({exc.strerror})") from None
-        select.select([], [conn], [], WAIT_SLICE_S)  # the peer's buffer is full: one slice
-        try:
-            conn.send(payload)
+            conn.send(payload, 0 if block else NOWAIT)  # blocking: one slice at most (SO_SNDTIMEO)
             return True
         except BlockingIOError:
             return False
@@ -134,7 +140,7 @@ class UnixTransport:
         try:
             if conn is None:
                 return False
-            conn.send(payload)  # never blocks: the socket is non-blocking
+            conn.send(payload, NOWAIT)
         except OSError:
             return False
         return True
@@ -142,17 +148,31 @@ class UnixTransport:
     def recv(self, deadline_ns: int | None) -> tuple[bytes, bytes] | None:
         """A message longer than ``MAX_FRAME_BYTES`` comes out cut at one byte more (the session
         counts it ``oversize``)."""
+        peer = self._connection()
+        if deadline_ns is None and peer is not None and not self.busy_poll:  # lockstep, joined
+            if self.role == "plant":
+                if self._recheck <= 0:
+                    got = self._others()
+                    if got is None or got[0] == self.peer:
+                        self._recheck = RECHECK_EVERY
+                    if got is not None:
+                        return got  # (a stranger's: a look again at the next receive)
+                self._recheck -= 1
+            try:
+                return self._take(self.peer or b"", peer)  # one call: it waits one slice at most
+            except BlockingIOError:
+                self._recheck = 0  # a slice without the peer: a look at the others next
+                return None
         end = time.monotonic_ns() + self.slice_ns
         if deadline_ns is not None:
             end = min(end, deadline_ns)
-        peer = self._connection()
         if self.role == "controller" and peer is None:  # the plant is not listening yet
             time.sleep(min(0.02, max(0.0, (end - time.monotonic_ns()) / NS_PER_S)))
             return None
         if self.busy_poll and peer is not None:
             while True:
                 try:
-                    return self._take(self.peer or b"", peer)
+                    return self._take(self.peer or b"", peer, NOWAIT)
                 except BlockingIOError:
                     if time.monotonic_ns() >= end:
                         return None
@@ -174,16 +194,33 @@ class UnixTransport:
                 if known is None:  # closed and forgotten earlier in this round
                     continue
                 with contextlib.suppress(BlockingIOError):
-                    got = self._take(*known)
+                    got = self._take(*known, NOWAIT)
                     if got is not None:
                         return got
             if deadline_ns is None or time.monotonic_ns() >= end:
                 return None
 
-    def _take(self, ident: bytes, sock: socket.socket) -> tuple[bytes, bytes] | None:
-        """Read one message; a closed connection is forgotten, or the peer gone if it was the peer."""
+    def _others(self) -> tuple[bytes, bytes] | None:
+        """The plant's look, without waiting, at every connection and its listener: a new
+        connection accepted, the first message waiting (the peer's too) returned."""
+        listener = self.listener
+        for fd, _ in self._poller.poll(0):
+            if listener is not None and fd == listener.fileno():
+                self._accept(listener)
+                continue
+            known = self._by_fd.get(fd)
+            if known is not None:
+                with contextlib.suppress(BlockingIOError):
+                    got = self._take(*known, NOWAIT)
+                    if got is not None:
+                        return got
+        return None
+
+    def _take(self, ident: bytes, sock: socket.socket, flags: int = 0) -> tuple[bytes, bytes] | None:
+        """Read one message (``flags`` 0: waiting one slice at most, SO_RCVTIMEO); a closed
+        connection is forgotten, or the peer gone if it was the peer."""
         try:
-            payload = sock.recv(MAX_FRAME_BYTES + 1)
+            payload = sock.recv(MAX_FRAME_BYTES + 1, flags)
         except ConnectionResetError:
             payload = b""
         if payload or not _hung_up(sock):
