@@ -16,7 +16,7 @@ from hil_bridge import config
 from hil_bridge.core.signals import SignalTable
 from hil_bridge.link.base import HandshakeError, PeerLost
 from hil_bridge.link.session import Link, open_link
-from hil_bridge.link.unix_transport import UnixTransport
+from hil_bridge.link.unix_transport import RECHECK_EVERY, UnixTransport
 
 Y = SignalTable.of(("a", "m"), ("b", "m/s"))
 U = SignalTable.of(("f", "N"))
@@ -143,6 +143,53 @@ def test_unix_connections_that_come_and_go_mid_run_are_read_and_forgotten() -> N
             plant.receive(time.monotonic_ns() + 10_000_000)  # what the strays left: messages, hang-ups
         assert plant.counters["undecodable"] == 6, plant.counters
         assert list(transport.conns) == [plant.peer]  # every stray forgotten once read and closed
+    finally:
+        plant.close()
+        ctrl.close()
+
+
+def test_a_lockstep_unix_receive_is_one_call_and_strangers_are_still_counted() -> None:
+    """Joined, a lockstep receive waits in the peer connection's own recv (the kernel ends it after
+    a slice), not in a poll before it: the plant looks at its other connections once every
+    RECHECK_EVERY receives, and what a stranger sent mid-run is still read and counted."""
+    plant, ctrl = pair("unix")
+    polls = {"plant": 0, "controller": 0}
+
+    class Counting:
+        """A poll object that counts its polls."""
+
+        def __init__(self, role: str, real: Any) -> None:
+            self.role, self.real = role, real
+
+        def poll(self, *args: Any) -> Any:
+            polls[self.role] += 1
+            return self.real.poll(*args)
+
+        def register(self, *args: Any) -> None:
+            self.real.register(*args)
+
+        def unregister(self, *args: Any) -> None:
+            self.real.unregister(*args)
+
+    for end in (plant, ctrl):
+        transport = end.transport
+        assert isinstance(transport, UnixTransport)
+        transport._poller = Counting(end.role, transport._poller)  # type: ignore[assignment]
+    ticks = 10 * RECHECK_EVERY
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as stranger:
+            stranger.connect(plant.endpoint[len("unix://"):])
+            stranger.send(b"\xc1 not msgpack")
+            for k in range(ticks):
+                plant.send(k, k, [1.0, 2.0])
+                frame = ctrl.wait_data(k)
+                assert frame is not None
+                ctrl.send(k, frame.due, [3.0], echo_ns=frame.send_ns)
+                back = plant.wait_data(k)
+                assert back is not None and back.values == (3.0,)
+        assert polls["controller"] == 0
+        assert polls["plant"] <= ticks // RECHECK_EVERY + 2, polls
+        assert plant.counters["undecodable"] == 1, plant.counters  # read and dropped during the ticks
     finally:
         plant.close()
         ctrl.close()

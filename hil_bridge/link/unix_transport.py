@@ -202,18 +202,25 @@ class UnixTransport:
 
     def _others(self) -> tuple[bytes, bytes] | None:
         """The plant's look, without waiting, at every connection and its listener: a new
-        connection accepted, the first message waiting (the peer's too) returned."""
-        listener = self.listener
+        connection accepted, the first message a stranger left returned, else the peer's."""
+        listener, peer = self.listener, None
         for fd, _ in self._poller.poll(0):
             if listener is not None and fd == listener.fileno():
                 self._accept(listener)
                 continue
             known = self._by_fd.get(fd)
-            if known is not None:
-                with contextlib.suppress(BlockingIOError):
-                    got = self._take(*known, NOWAIT)
-                    if got is not None:
-                        return got
+            if known is None:
+                continue
+            if known[0] == self.peer:
+                peer = known  # (after the strangers: the peer's frame is there on most looks)
+                continue
+            with contextlib.suppress(BlockingIOError):
+                got = self._take(*known, NOWAIT)
+                if got is not None:
+                    return got
+        if peer is not None:
+            with contextlib.suppress(BlockingIOError):
+                return self._take(*peer, NOWAIT)
         return None
 
     def _take(self, ident: bytes, sock: socket.socket, flags: int = 0) -> tuple[bytes, bytes] | None:
