@@ -131,7 +131,10 @@ class Recorder:
         """Append one row (exactly one value per column)."""
         if len(row) != self.n:
             raise ValueError(f"{self.base.name}: row of {len(row)} values, expected {self.n}")
-        self._rows.extend(row)
+        if type(row) is list:
+            self._rows.fromlist(row)  # a third of extend's cost, which appends value by value
+        else:
+            self._rows.extend(row)
         self.rows += 1
         if self._file is not None and (len(self._rows) >= self._flush_values
                                        or time.monotonic() >= self._next_flush):
