@@ -73,13 +73,21 @@ class QuadrotorCascade:
     def _warm_up(self) -> None:
         """Load the compiled kernels now, not in the first tick (see hil_bridge.core.compiled)."""
         self._scratch = np.zeros(len(LOOPS))  # the integrals of the laws that keep none
+        self._ref: tuple[Sequence[float], list[float], np.ndarray] = ([], [], np.empty(0))
+        """The last reference given (the list, a copy of it, the array it came from): the step
+        of the same tick takes the array, unless the list was changed in place since."""
+        self._integrals: tuple[tuple[float, ...], np.ndarray] = ((), self._scratch)
+        """The last state :meth:`step` returned and the array that holds the same values: the
+        next step updates that array in place instead of making one from the tuple."""
         self.step(self.initial_state(), [0.0] * len(QUAD_MEASUREMENT), self.reference(0.0), 0.0)
 
     def initial_state(self) -> tuple[float, ...]:
         return ()
 
     def reference(self, t: float) -> list[float]:
-        ref: list[float] = self.trajectory.reference(t)
+        arr = self.trajectory.reference_array(t)
+        ref: list[float] = arr.tolist()
+        self._ref = ref, list(ref), arr
         return ref
 
     def operating_reference(self) -> list[float]:
@@ -90,10 +98,19 @@ class QuadrotorCascade:
 
     def step(self, state: tuple[float, ...], y: Sequence[float], ref: Sequence[float],
              t: float) -> tuple[tuple[float, ...], list[float]]:
-        integrals = np.array(state) if state else self._scratch
+        last, integrals = self._integrals
+        if state is not last:  # (a tuple: unchanged if it is the one returned last)
+            integrals = np.array(state) if state else self._scratch
+        given, values, r = self._ref
+        if ref is not given or ref != values:
+            r = np.asarray(ref, float)
         u = cascade_step(self.law_kind, self.gains, self.model, self.nominal, integrals,
-                         np.asarray(y, float), np.asarray(ref, float), self.dt)
-        return (tuple(integrals.tolist()) if state else state), u.tolist()
+                         np.asarray(y, float), r, self.dt)
+        if not state:
+            return state, u.tolist()
+        nxt = tuple(integrals.tolist())
+        self._integrals = nxt, integrals
+        return nxt, u.tolist()
 
     # -- the autopilot's part over MAVLink (hil_bridge.core.protocols.Px4Law) ----------------------
 

@@ -84,8 +84,13 @@ class PoseTrajectory:
 
     def reference(self, t: float) -> list[float]:
         """:data:`POSE_REFERENCE` at time ``t`` (s)."""
-        ref: list[float] = pose_reference(self.code, self.q, t).tolist()
+        ref: list[float] = self.reference_array(t).tolist()
         return ref
+
+    def reference_array(self, t: float) -> np.ndarray:
+        """:meth:`reference` as the array the compiled laws take."""
+        out: np.ndarray = pose_reference(self.code, self.q, t)
+        return out
 
 
 @dataclass(frozen=True)

@@ -249,6 +249,13 @@ class QuadrotorPlant:
         self.mixer = mixer_coefficients(self.params)
         self.method = METHODS[self.params.integrator]
         self._w_scale: np.ndarray | None = None
+        self._mixed: tuple[Sequence[float], list[float], np.ndarray] = ([], [], np.empty(0))
+        """The last input list mixed, a copy of its values then, and its rotor commands (rad/s,
+        before any motor fault): a tick's record row and its step mix the same input once."""
+        self._last: tuple[Sequence[float], list[float], np.ndarray] = ([], [], np.empty(0))
+        """The last state :meth:`advance` returned (the list, a copy of it, the array it came
+        from): the next tick steps from that list without converting it again, unless it was
+        changed in place since."""
         # Load the compiled kernels now, not in the first tick (hil_bridge.core.compiled: warm-up).
         self.advance(self.initial_state(), self.safe_input(), 0)
 
@@ -257,22 +264,31 @@ class QuadrotorPlant:
         w0 = self.params.hover_speed_rad_s() if i.rotors_at_hover else 0.0
         return [*i.position_m, *i.attitude_rad, *i.velocity_m_s, *i.angular_rate_rad_s, w0, w0, w0, w0]
 
+    def _mix(self, u: Sequence[float]) -> np.ndarray:
+        """The rotor commands (rad/s) of input ``u``, the motor faults applied; one mixer call for
+        the same unchanged list twice in a row."""
+        last, values, w = self._mixed
+        if u is not last or u != values:
+            w = mix_speeds(np.asarray(u, float), self.mixer)
+            self._mixed = u, list(u), w
+        return w if self._w_scale is None else w * self._w_scale
+
     def advance(self, x: Sequence[float], u: Sequence[float], tick: int, first: int = 0,
                 count: int | None = None) -> list[float]:
         n = self.substeps - first if count is None else count
-        w = mix_speeds(np.asarray(u, float), self.mixer)
-        if self._w_scale is not None:
-            w = w * self._w_scale
-        nxt: list[float] = advance_state(np.asarray(x, float), w, self.coefficients, self.h, n,
-                                         self.method).tolist()
+        last, values, arr = self._last
+        if x is not last or x != values:
+            arr = np.asarray(x, float)
+        nxt_arr = advance_state(arr, self._mix(u), self.coefficients, self.h, n, self.method)
+        nxt: list[float] = nxt_arr.tolist()
+        self._last = nxt, list(nxt), nxt_arr
         return nxt
 
     def measure(self, x: Sequence[float], tick: int) -> list[float]:
         return list(x[:12])
 
     def extras_row(self, x: Sequence[float], u: Sequence[float], tick: int) -> list[float]:
-        w = mix_speeds(np.asarray(u, float), self.mixer)
-        out: list[float] = (w if self._w_scale is None else w * self._w_scale).tolist()
+        out: list[float] = self._mix(u).tolist()
         return out
 
     def set_motor_efficiency(self, efficiency: Sequence[float]) -> None:

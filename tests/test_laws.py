@@ -143,3 +143,51 @@ def test_the_generic_law_modules_import_nothing_quadrotor_specific(module: str) 
     names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
     names += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
     assert not [n for n in names if "quadrotor" in n]
+
+
+def test_the_pid_step_takes_its_reference_and_state_arrays_and_sees_changed_lists(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A tick's step takes the array its reference came from and the array of the state it
+    returned last, converting only the measurement; a reference list changed in place is
+    converted again, and every step equals a fresh law's."""
+    import numpy as np
+
+    import controller_node.quadrotor_pid as pid
+    from conftest import QUAD
+    from hil_bridge import config
+    from hil_bridge.run.cores import ControllerCore
+    law, fresh = (ControllerCore(config.load(QUAD)).law for _ in range(2))
+    converted = 0
+
+    class Counting:
+        """numpy, counting its conversions of lists and tuples to arrays."""
+
+        def __getattr__(self, name: str) -> object:
+            return getattr(np, name)
+
+        def asarray(self, *args: object, **kw: object) -> np.ndarray:
+            nonlocal converted
+            converted += 1
+            return np.asarray(*args, **kw)  # type: ignore[call-overload,no-any-return]
+
+        def array(self, *args: object, **kw: object) -> np.ndarray:
+            nonlocal converted
+            converted += 1
+            return np.array(*args, **kw)  # type: ignore[call-overload,no-any-return]
+
+    y = [1.0, 0.1, 0.0, 0.01, -0.02, 0.0, 0.0, 0.5, 0.1, 0.0, 0.0, 0.0]
+    state, state_f = law.initial_state(), fresh.initial_state()
+    monkeypatch.setattr(pid, "np", Counting())
+    for k in range(10):
+        t = k / 1000
+        ref = law.reference(t)
+        state, u = law.step(state, y, ref, t)
+        monkeypatch.setattr(pid, "np", np)
+        state_f, u_f = fresh.step(state_f, list(y), fresh.reference(t), t)
+        monkeypatch.setattr(pid, "np", Counting())
+        assert (state, u) == (state_f, u_f)
+    assert converted == 10 + 1  # the measurement each tick, the initial state once
+    ref = law.reference(0.5)
+    ref[0] += 0.25  # changed in place: converted again
+    monkeypatch.setattr(pid, "np", np)
+    assert law.step(state, y, ref, 0.5) == fresh.step(state_f, y, ref, 0.5)

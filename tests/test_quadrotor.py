@@ -148,3 +148,33 @@ def test_substeps_integrate_the_same_trajectory_more_finely() -> None:
     a = fly(plant(rate_hz=100, substeps=10), u, 100)
     b = fly(plant(rate_hz=1000, substeps=1), u, 1000)
     assert a == pytest.approx(b, rel=1e-12, abs=1e-12)
+
+
+def test_a_tick_mixes_its_input_once_and_a_list_changed_in_place_is_mixed_again(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The record row (extras_row) and the step of a tick take the same input list: one mixer
+    call for both. A list changed in place since is mixed again, and a state list changed in
+    place is stepped from its new values: the same as a fresh plant's."""
+    import plant_node.quadrotor as quad
+    calls = 0
+    real = quad.mix_speeds
+
+    def counting(u: np.ndarray, mc: np.ndarray) -> np.ndarray:
+        nonlocal calls
+        calls += 1
+        return real(u, mc)
+
+    p, fresh = plant(), plant()
+    monkeypatch.setattr(quad, "mix_speeds", counting)
+    x = p.initial_state()
+    for k in range(10):
+        u = [4.8 + 0.01 * k, 0.001, -0.002, 0.0005]
+        p.extras_row(x, u, k)
+        x = p.advance(x, u, k)
+    assert calls == 10
+    u[0] = 3.0  # changed in place: mixed again
+    x[2] = 5.0  # the state list the last step returned, changed in place
+    got = p.extras_row(x, u, 10), p.advance(x, u, 10)
+    assert calls == 11  # once more, for both
+    monkeypatch.setattr(quad, "mix_speeds", real)
+    assert got == (fresh.extras_row(list(x), list(u), 10), fresh.advance(list(x), list(u), 10))
