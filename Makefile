@@ -42,8 +42,10 @@ run: $(STAMP) bytecode
 	    --with-bench configs/quadrotor-pid-ds1104.toml --hil
 
 ## test: the whole test suite (end-to-end tests start real processes on loopback), one worker
-## process per CPU (pytest-xdist; TEST_JOBS=0 runs it in one process, one test at a time)
-TEST_JOBS ?= auto
+## process per CPU and one more (pytest-xdist; TEST_JOBS=0 runs it in one process, one test at a
+## time). The extra worker fills the CPU a test leaves idle while it waits for a timeout or a grace
+## period (an autopilot that never connects, a stalled peer): 134 s against 143 s on 2 CPUs.
+TEST_JOBS ?= $(shell expr $$(nproc) + 1)
 test: setup
 	$(BIN)/python -m pytest -n $(TEST_JOBS) --dist worksteal
 
