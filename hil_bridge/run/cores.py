@@ -98,7 +98,9 @@ class PlantCore:
         self._motors = hook(m, MotorFaults) if self.faults.motors else None
         self._sensing: SignalFaults | None = None
         sensors = hook(m, SensorFaults)
-        if self.faults.sensing and sensors is not None and cfg.link.transport != "mavlink":
+        # Over MAVLink and ArduPilot's JSON path the autopilot loop applies the sensor faults to
+        # what it sends (run/px4.py, run/ardupilot.py), not to our measurement chain.
+        if self.faults.sensing and sensors is not None and cfg.link.transport not in ("mavlink", "ardupilot"):
             names = m.outputs.names
             groups = {s: [names.index(n) for n in sig] for s, sig in sensors.sensor_signals.items()}
             east, north, up = (names.index(n) for n in sensors.position_enu)
