@@ -91,6 +91,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_link(args, cfg, cfg.link.endpoint, ("plant", "controller"))
     if args.live is not None and not 0 <= args.live < 65536:
         raise ConfigError(args.config, "--live", f"expected a TCP port (0 to 65535), got {args.live}")
+    if args.live is not None and cfg.link.transport == "mavlink":
+        raise ConfigError(cfg.source, "--live", "expected a ZeroMQ or unix link (the MAVLink loops have "
+                          "no tap yet); got link.transport = \"mavlink\"")
     return launch(cfg, new_run_dir(cfg, args.out), live=args.live)
 
 
@@ -111,9 +114,9 @@ def _node(args: argparse.Namespace, role: str) -> int:
         problem = prefix_problem(args.tap)
         if problem is not None:
             raise ConfigError(cfg.source, "--tap", problem)
-        if cfg.link.transport == "mavlink":
-            raise ConfigError(cfg.source, "--tap", "expected a ZeroMQ or unix link (the MAVLink loops "
-                              "have no tap yet)")
+        if cfg.link.transport in ("mavlink", "ardupilot"):
+            raise ConfigError(cfg.source, "--tap", "expected a ZeroMQ or unix link (the MAVLink and "
+                              "ArduPilot loops have no tap yet)")
     out = Path(args.out or f"{cfg.run.out_dir}/{cfg.run.name}-{role}")
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -138,7 +141,7 @@ def _node(args: argparse.Namespace, role: str) -> int:
         run = px4.run_plant if role == "plant" else px4.run_controller
     else:
         run = run_plant if role == "plant" else run_controller
-    if args.tap:
+    if args.tap:  # (zmq or unix: refused above for the others)
         outcome = (run_plant if role == "plant" else run_controller)(cfg, endpoint, out, cpu, args.tap)
     else:
         outcome = run(cfg, endpoint, out, cpu)

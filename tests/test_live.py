@@ -334,6 +334,10 @@ def test_replay_refuses_a_run_of_another_configuration(tmp_path: Path) -> None:
     (["watch", "ipc://" + "/tmp/" + "x" * 120], ("a unix socket's limit",)),
     (["view", "/no/such/run"], ("/no/such/run", "expected a run folder")),
     (["run", str(QUAD), "--live", "70000"], ("--live", "expected a TCP port")),
+    (["plant", str(ROOT / "configs/ardupilot-sitl.toml"), "--tap", "ipc:///tmp/hil-test-tap"],
+     ("--tap", "expected a ZeroMQ or unix link")),
+    (["run", str(ROOT / "configs/quadrotor-pid-mavlink.toml"), "--live"],
+     ("--live", "expected a ZeroMQ or unix link")),
 ])
 def test_a_bad_tap_run_or_port_is_refused_naming_it(args: list[str], names: tuple[str, ...]) -> None:
     done = hil(*args, timeout=60)

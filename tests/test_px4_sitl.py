@@ -148,7 +148,7 @@ def test_free_run_steps_are_not_missed_ticks_and_report_needs_no_controller(tmp_
     port = _free_port()
     run = tmp_path / "run"
     plant = subprocess.Popen([sys.executable, "-m", "hil_bridge.cli", "plant", str(SITL), "--out", str(run),
-                              "--endpoint", f"tcp:127.0.0.1:{port}", "--set", "run.duration_s=1.0",
+                              "--endpoint", f"tcp:127.0.0.1:{port}", "--set", "run.duration_s=3.0",
                               "--set", "link.connect_timeout_s=20.0"], cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     answered: list[int] = []
@@ -165,9 +165,12 @@ def test_free_run_steps_are_not_missed_ticks_and_report_needs_no_controller(tmp_
     assert plant.returncode == 0, err
     lockstep = next(e["tick"] for e in events(run) if e["event"] == "lockstep")
     assert lockstep >= 39  # the first answer is to the 40th step (or later, if it came late)
+    assert answered[0] == 39 * 1_000_000 // 250  # the 40th step's time (250 Hz), answered first
     summary = json.loads((run / "summary.json").read_text())
     assert summary["link"]["missed"] == 0
-    assert load_record(run / "plant")["missed"].sum() == 0
+    rec = load_record(run / "plant")
+    assert rec["missed"].sum() == 0
+    assert (rec["rtt_ns"][:lockstep] == -1).all() and (rec["rtt_ns"][lockstep:] > 0).all()
     # hil report on a folder with the plant's record and a flight, no controller record
     (run / "flight.json").write_text(json.dumps({
         "script": "takeoff-hold-land", "completed": False, "reason": "a test", "home": None, "phases": [
@@ -230,6 +233,7 @@ def test_px4_takes_off_holds_and_lands(tmp_path: Path) -> None:
     assert f["hold"]["seconds"] >= 5.0 and f["hold"]["max_horizontal_drift_m"] < 0.3
     assert f["landing"]["offset_from_takeoff_m"] < 0.5 and f["landing"]["touchdown_speed_m_s"] < 1.5
     assert s["link"]["missed"] == 0
+    assert (load_record(run / "plant")["rtt_ns"][f["lockstep_from_tick"]:] > 0).all()  # each step answered
     for name in ("plant.json", "plant.tlog", "gcs.tlog", "px4.log", "flight.json", "config.toml",
                  "flight.png"):
         assert (run / name).exists(), name
