@@ -29,7 +29,7 @@ MAX_SIGNALS = 12
 """Signals one panel draws at most (beyond that a chart is unreadable)."""
 MAX_PANELS = 32
 THD_MAX_SAMPLES = 1 << 16
-"""Samples of one THD window (signals x ticks) at most: the node sends them in one message
+"""Values of one THD window ((signals + the tick) x ticks) at most: the node sends them in one message
 (8 bytes each, 512 KiB), once per window, off its tick's regular path."""
 
 
@@ -159,10 +159,11 @@ def _thd_checked(spec: PanelSpec, key: str, resolved: Mapping[str, Any], control
             raise ConfigError(src, f"{key}.fundamental_hz", "expected the fundamental's frequency (Hz, > 0): "
                               "this plant has no plant.source.frequency_hz to take it from")
     ticks = round(spec.cycles * control_rate_hz / f0)
-    if ticks < 2 * spec.cycles or ticks * len(spec.signals) > THD_MAX_SAMPLES:
+    samples = ticks * (len(spec.signals) + 1)  # as the tap sends them: the tick column too
+    if ticks < 2 * spec.cycles or samples > THD_MAX_SAMPLES:
         raise ConfigError(src, f"{key}.cycles", f"expected a window of 2 to {THD_MAX_SAMPLES} samples "
-                          f"(signals x ticks at {control_rate_hz:g} Hz): {spec.cycles} cycles of {f0:g} Hz x "
-                          f"{len(spec.signals)} signals are {ticks * len(spec.signals)}")
+                          f"((signals + the tick) x ticks at {control_rate_hz:g} Hz): {spec.cycles} cycles "
+                          f"of {f0:g} Hz x ({len(spec.signals)} signals + 1) are {samples}")
     return dataclasses.replace(spec, fundamental_hz=float(f0))
 
 

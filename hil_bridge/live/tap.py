@@ -36,6 +36,7 @@ import msgpack
 import zmq
 
 from hil_bridge.core.constants import NS_PER_S
+from hil_bridge.core.panels import MAX_SIGNALS, THD_MAX_SAMPLES
 from hil_bridge.core.protocols import Tunable, Tunes
 from hil_bridge.core.records import EventLog
 
@@ -54,10 +55,10 @@ BATCH_ROWS = 10
 view's requests: one message and two socket queries every ``10 * every`` ticks."""
 HOLD_SLICE_MS = 50
 """A paused node's wait for the view's next request, between the link's heartbeats."""
-WINDOW_MAX_VALUES = 1 << 16
+WINDOW_MAX_VALUES = THD_MAX_SAMPLES
 """Values (columns x ticks, the tick column included) one ``window`` holds at most: 512 KiB, under
-the view's message limit (1 MiB)."""
-WINDOW_MAX_COLUMNS = 12
+the view's message limit (1 MiB); the limit the config checks a THD panel against."""
+WINDOW_MAX_COLUMNS = MAX_SIGNALS
 
 
 class TapError(ValueError):
