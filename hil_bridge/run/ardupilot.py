@@ -135,6 +135,8 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
         reply = b""
         frame_rate = 0
         x, u = state["x"], model.safe_input()
+        faults = bool(core.faults)
+        row: list[float] | None = None  # this frame's record row, written once the reply is sent
         sent = 0
         t0 = time.perf_counter()
         begin = time.monotonic_ns()
@@ -179,13 +181,14 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 if pkt.frame_rate_hz != frame_rate:
                     frame_rate = pkt.frame_rate_hz
                     events.emit("frame_rate", tick=k, ardupilot_hz=frame_rate, plant_hz=rate)
-                for e in core.begin(k):
-                    events.emit(**e)
+                if faults:  # (a run without faults makes no call for them)
+                    for e in core.begin(k):
+                        events.emit(**e)
                 u = ap.from_ardupilot(pkt.pwm_us)
                 core.inbound(k, u)  # (the down link's impairments, outages and chain, as on our links)
                 timeline = core.timeline(k)
                 rtt = arrived - sent if k > 0 else -1  # ArduPilot's turn: our answer to its next frame
-                rec.write(core.row(k, x, timeline[0][1], 0, rtt, 0))
+                row = core.row(k, x, timeline[0][1], 0, rtt, 0)
                 x = core.advance(x, timeline, k)
                 k += 1
                 state["x"], state["tick"] = x, k
@@ -195,8 +198,12 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
                 reply = encode_state(k / rate, up(k, sent_state))
                 sock.sendto(reply, peer)
                 sent = time.monotonic_ns()
+                rec.write(row)  # while ArduPilot computes its answer, not before the state is sent
+                row = None
                 out.ticks = k
         finally:
+            if row is not None:  # a frame cut short (a diverged step, a failed send) is recorded too
+                rec.write(row)
             out.wall_s = time.perf_counter() - t0
             out.frames = dict(counters)
             out.extra["chains"] = {**core.chain_stats(), **up.stats()}

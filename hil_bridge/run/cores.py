@@ -511,6 +511,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int, tap_prefix: s
         rate, substeps, ticks = cfg.run.control_rate_hz, cfg.substeps, cfg.run.ticks
         realtime = cfg.run.mode == "realtime"
         spin_ns = cfg.run.spin_us * 1000
+        faults = bool(core.faults)
         x = state["x"]
         start = time.monotonic_ns() + START_DELAY_NS
         t0 = time.perf_counter()
@@ -518,8 +519,9 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int, tap_prefix: s
             for k in range(ticks):
                 if stop.set:
                     raise Interrupted("interrupted")
-                for e in core.begin(k):
-                    events.emit(**e)
+                if faults:  # (a run without faults makes no call for them)
+                    for e in core.begin(k):
+                        events.emit(**e)
                 lateness = missed = 0
                 next_deadline = None
                 if realtime:

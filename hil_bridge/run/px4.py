@@ -248,6 +248,7 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
         stream = MavStream(conn, MavlinkCodec(1, SIM_COMPONENT, peer_system_id=cfg.link.autopilot_system_id,
                                               signing_key=signing_key(cfg)), tlog, stop, "autopilot")
         x, u = state["x"], model.safe_input()
+        faults = bool(core.faults)
         codec = stream.codec
         lockstep_from: int | None = None  # the step lockstep began at
         t0 = t_lock = time.perf_counter()  # (t_lock: when the first answer came)
@@ -260,8 +261,9 @@ def run_plant(cfg: Config, endpoint: str, out_dir: Path, cpu: int) -> Outcome:
             for k in range(cfg.run.ticks):
                 t_usec = k * 1_000_000 // rate
                 lateness = wait_until(start_ns + k * NS_PER_S // rate, cfg.run.spin_us * 1000) if paced else 0
-                for e in core.begin(k):
-                    events.emit(**e)
+                if faults:  # (a run without faults makes no call for them)
+                    for e in core.begin(k):
+                        events.emit(**e)
                 sampled = px4.px4_sample(x, u)
                 gps_due = k % gps_every == 0
                 dropped: set[str] = set()
