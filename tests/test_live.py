@@ -97,11 +97,11 @@ def test_the_node_refuses_and_counts_bad_requests_and_applies_a_good_one(prefix:
         hostile = ctx.socket(zmq.PUSH)
         hostile.connect(tap_endpoints(prefix, "controller")[1])
         hostile.send(b"x" * 10_000)  # over the request size: libzmq cuts that sender, no one else
-        done = 0
+        done, give_up = 0, time.monotonic() + 30  # bounded in time: a loaded machine delivers late
         while tap.counters["requests"] < len(bad) + 1:
             done += 1
             tap.after(done, [0.0])
-            assert done < 100_000, tap.counters
+            assert time.monotonic() < give_up, tap.counters
         assert law.kp == 2.5
         assert tap.counters["malformed"] == 2 and tap.counters["refused_op"] == 1
         assert tap.counters["refused_set"] == 4
@@ -129,14 +129,14 @@ def test_the_tap_sends_a_window_of_consecutive_rows_when_asked_and_refuses_a_bad
                     {"op": "window", "columns": [2], "ticks": 10**6}):
             push.send(msgpack.packb(bad))
         push.send(msgpack.packb({"op": "window", "columns": [3, 2], "ticks": 23}))
-        calls, k = [], 0
+        calls, k, give_up = [], 0, time.monotonic() + 30
         while tap.counters["requests"] < 5 or tap._window is not None:  # the plant's loop: k ticks done
             row = [float(k), k / 100.0, 10.0 * k, -float(k)]
             k += 1
             if k >= tap.next:
                 calls.append(k)
                 tap.after(k, row)
-            assert k < 100_000, tap.counters
+            assert time.monotonic() < give_up, tap.counters
         assert tap.counters["refused_window"] == 4
         got: dict[str, list[Any]] = {"rows": [], "window": []}
         while reader.poll(200):

@@ -19,7 +19,7 @@ from hil_bridge.run.px4 import UpFrame, UpLink
 from plant_node.multirotor import MultirotorParams
 
 MAV = CONFIGS / "quadrotor-pid-mavlink.toml"
-STEPS = 150
+STEPS = 400  # (the plant free-runs at real time until the first answer: room for a late one)
 DELAY = 3  # ticks of 4 ms
 
 
@@ -101,7 +101,7 @@ def test_link_up_delays_hil_sensor_and_link_down_the_commands_by_their_ticks(tmp
     hover = MultirotorParams().hover_command()
     for run, lag in ((ideal, 0), (late, 2)):
         rec, start = load_record(run / "plant"), lockstep_tick(run)
-        assert start < 100, "lockstep came too late to check the commands"
+        assert start < STEPS - 50, "lockstep came too late to check the commands"
         for k in range(max(start, DELAY) + 5, STEPS, 10):  # (float32 on the wire)
             assert rec["m1"][k] == pytest.approx(hover * (0.5 + 0.001 * (k - lag)), rel=1e-6), k
         assert list(rec["m1"][:lag]) == [0.0] * lag  # motors off until the first command lands

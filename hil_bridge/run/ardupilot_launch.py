@@ -93,7 +93,7 @@ def _stop(p: subprocess.Popen[bytes], first: int) -> None:
         p.wait()
 
 
-def flight_figures(run_dir: Path, flight: dict[str, Any], altitude_m: float, rate_hz: int) -> dict[str, Any]:
+def flight_figures(run_dir: Path, flight: dict[str, Any], altitude_m: float) -> dict[str, Any]:
     """Ground truth over the flight's phases, from the plant record (its t is ArduPilot's clock: one
     frame per step, from its first frame)."""
     rec = load_record(run_dir / "plant")
@@ -198,8 +198,7 @@ def launch(cfg: Config, run_dir: Path, directory: str | None, plan: str, instanc
                         (code, reason))
     if flight is not None:
         (run_dir / "ardupilot-flight.json").write_text(json.dumps(flight, indent=1) + "\n")
-        summary["ardupilot_flight"] = flight_figures(run_dir, flight, altitude_m,
-                                                     cfg.run.control_rate_hz)
+        summary["ardupilot_flight"] = flight_figures(run_dir, flight, altitude_m)
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(format_summary(summary))
     if "ardupilot_flight" in summary:

@@ -64,6 +64,7 @@ def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeo
     assert px4 is not None
     s = px4.px4_sample(model.initial_state(), model.safe_input())
     sensor, rate = s["sensor"], cfg.run.control_rate_hz
+    gps_every = max(1, round(rate / px4.px4_gps_rate_hz))  # as the plant's loop sends HIL_GPS
     noise = (np.random.default_rng(0).standard_normal((1024, 10)) * sample_sd(cfg)).tolist()
     stop = StopFlag()
     link = open_link(endpoint, "simulator", connect_timeout_s, stop)
@@ -83,7 +84,7 @@ def minimal_simulator(endpoint: str, system_id: int, sim_s: float, connect_timeo
             mag = [b + e for b, e in zip(sensor["mag_frd_gauss"], n[6:9])]
             msgs = [codec.hil_state_quaternion(t_usec, s["quaternion"], s["rates_frd"], s["truth"],
                                                s["accel_frd_mg"])]
-            if k % 25 == 0:
+            if k % gps_every == 0:
                 msgs.append(codec.hil_gps(t_usec, s["gps"]))
             msgs.append(codec.hil_sensor(t_usec, accel, gyro, mag, sensor["abs_pressure_hpa"] + n[9],
                                          sensor["pressure_alt_m"],
