@@ -91,6 +91,8 @@ def test_an_instance_whose_port_is_in_use_is_refused(tmp_path: Path) -> None:
     assert r.returncode == 2, r.stderr
     assert "--instance" in r.stderr and f"TCP port {4560 + instance}" in r.stderr, r.stderr
     assert not (tmp_path / "run").exists()
+    from hil_bridge.run.autopilot import reservation_path
+    assert not reservation_path(instance).exists()  # the hold taken to look at it is not left behind
 
 
 def test_an_instance_reservation_is_exclusive_and_leaves_no_file() -> None:
@@ -233,7 +235,9 @@ def test_px4_takes_off_holds_and_lands(tmp_path: Path) -> None:
     assert f["hold"]["seconds"] >= 5.0 and f["hold"]["max_horizontal_drift_m"] < 0.3
     assert f["landing"]["offset_from_takeoff_m"] < 0.5 and f["landing"]["touchdown_speed_m_s"] < 1.5
     assert s["link"]["missed"] == 0
-    assert (load_record(run / "plant")["rtt_ns"][f["lockstep_from_tick"]:] > 0).all()  # each step answered
+    rtt = load_record(run / "plant")["rtt_ns"]
+    assert (rtt[f["lockstep_from_tick"]:-1] > 0).all()  # each lockstep step answered (the last row:
+    # the motors made safe at the end)
     for name in ("plant.json", "plant.tlog", "gcs.tlog", "px4.log", "flight.json", "config.toml",
                  "flight.png"):
         assert (run / name).exists(), name

@@ -215,7 +215,7 @@ def reserve_instance(wanted: int | None) -> Reservation:
         problem = instance_problem(i)
         if problem is None:
             return Reservation(i, f)
-        f.close()
+        Reservation(i, f).release()  # held, not usable: the file goes, as on every release
         problems.append(problem)
     raise ConfigError("command line", "--instance", "expected a free PX4 instance: "
                       + ("; ".join(problems) if wanted is not None else
